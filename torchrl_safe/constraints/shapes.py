@@ -1,0 +1,247 @@
+"""Unsafe-set shapes the tasks use: parallel barriers, boxes and circles."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+
+from torchrl_safe.constraints.base import Constraint, check_indices, read_key, select_position
+
+__all__ = ["ParallelBarriers", "BoxObstacle", "CircleObstacles"]
+
+
+def _finite(name: str, value: float) -> float:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}.")
+    return value
+
+
+def _vector(name: str, value: Sequence[float], dims: int | None = None) -> tuple[float, ...]:
+    try:
+        out = tuple(_finite(name, v) for v in value)
+    except TypeError as err:
+        raise TypeError(f"{name} must be a sequence of numbers, got {value!r}.") from err
+    if not out or (dims is not None and len(out) != dims):
+        raise ValueError(f"{name} must hold {dims or 'at least one'} numbers, got {value!r}.")
+    return out
+
+
+class ParallelBarriers(Constraint):
+    """Two parallel barriers: safe strictly between ``low`` and ``high`` along one coordinate.
+
+    With :math:`p` the coordinate ``position_index`` of ``position_key``:
+
+    .. math::
+
+        d(s) = \\min(p - \\text{low},\\; \\text{high} - p)
+
+    The optional ``buffer_width`` marks the band of that width inside each barrier (between
+    the barrier and an inner line) as the buffer area of the task: it is safe, and
+    :meth:`in_buffer` tells whether a state lies in it.
+
+    Args:
+        low (float): position of the lower barrier.
+        high (float): position of the upper barrier, ``> low``.
+        position_index (int): the coordinate of ``position_key`` the barriers bound.
+
+    Keyword Args:
+        position_key (NestedKey): the entry holding the position. Default ``"observation"``.
+        buffer_width (float): width of each buffer area, in ``[0, (high - low) / 2)``.
+            Default ``0``.
+
+    Reference: the Ant task of section 4.5.1 of the thesis (after Achiam et al. 2017).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> c = ParallelBarriers(low=-2.0, high=2.0, position_index=1, buffer_width=0.5)
+        >>> td = TensorDict({"observation": torch.tensor([[0.0, 1.75], [0.0, -2.5]])}, [2])
+        >>> c.distance(td)
+        tensor([ 0.2500, -0.5000])
+        >>> c.in_buffer(td)
+        tensor([ True, False])
+    """
+
+    def __init__(
+        self,
+        low: float,
+        high: float,
+        position_index: int,
+        *,
+        position_key: NestedKey = "observation",
+        buffer_width: float = 0.0,
+    ):
+        self.low = _finite("low", low)
+        self.high = _finite("high", high)
+        if not self.high > self.low:
+            raise ValueError(f"high must be greater than low, got low={low}, high={high}.")
+        (self.position_index,) = check_indices([position_index], 1)
+        self.buffer_width = _finite("buffer_width", buffer_width)
+        if not 0.0 <= self.buffer_width < (self.high - self.low) / 2:
+            raise ValueError(
+                f"buffer_width must lie in [0, (high - low) / 2) = [0, {(high - low) / 2}), "
+                f"got {buffer_width}."
+            )
+        self.position_key = position_key
+        self.in_keys = [position_key]
+
+    def _coordinate(self, td: TensorDictBase) -> torch.Tensor:
+        value = read_key(td, self.position_key, self)
+        return select_position(value, (self.position_index,))[..., 0]
+
+    def distance(self, td: TensorDictBase) -> torch.Tensor:
+        p = self._coordinate(td)
+        return torch.minimum(p - self.low, self.high - p)
+
+    def in_buffer(self, td: TensorDictBase) -> torch.Tensor:
+        """``True`` for safe states within ``buffer_width`` of a barrier."""
+        d = self.distance(td)
+        return (d > 0) & (d <= self.buffer_width)
+
+    def __repr__(self) -> str:
+        return (
+            f"ParallelBarriers(low={self.low}, high={self.high}, "
+            f"position_index={self.position_index}, position_key={self.position_key!r}, "
+            f"buffer_width={self.buffer_width})"
+        )
+
+
+class BoxObstacle(Constraint):
+    """An axis-aligned box (a bar, when thin) that must not be entered.
+
+    With :math:`p` the selected position, :math:`c` the centre and :math:`h` the half extents,
+    :math:`q = |p - c| - h` and the signed distance of the box is
+
+    .. math::
+
+        d(s) = \\lVert \\max(q, 0) \\rVert_2 + \\min(\\max_i q_i, 0)
+
+    positive outside the box and negative inside it.
+
+    Args:
+        center (sequence of float): the box centre, one number per position dimension.
+        half_extents (sequence of float): positive half sizes, same length as ``center``.
+
+    Keyword Args:
+        position_key (NestedKey): the entry holding the position. Default ``"observation"``.
+        position_indices (sequence of int): the coordinates of ``position_key`` that form
+            the position. Default ``(0, 1)``, or ``range(len(center))``.
+
+    Reference: the Reacher barrier of section 4.5.1 of the thesis.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> bar = BoxObstacle(center=[0.0, 0.0], half_extents=[0.1, 1.0])
+        >>> td = TensorDict({"observation": torch.tensor([[0.4, 0.0], [0.05, 0.5]])}, [2])
+        >>> bar.distance(td)
+        tensor([ 0.3000, -0.0500])
+    """
+
+    def __init__(
+        self,
+        center: Sequence[float],
+        half_extents: Sequence[float],
+        *,
+        position_key: NestedKey = "observation",
+        position_indices: Sequence[int] | None = None,
+    ):
+        self.center = _vector("center", center)
+        self.half_extents = _vector("half_extents", half_extents, len(self.center))
+        if any(h <= 0 for h in self.half_extents):
+            raise ValueError(f"half_extents must all be > 0, got {half_extents!r}.")
+        if position_indices is None:
+            position_indices = range(len(self.center))
+        self.position_indices = check_indices(position_indices, len(self.center))
+        self.position_key = position_key
+        self.in_keys = [position_key]
+
+    def distance(self, td: TensorDictBase) -> torch.Tensor:
+        p = select_position(read_key(td, self.position_key, self), self.position_indices)
+        center = p.new_tensor(self.center)
+        half = p.new_tensor(self.half_extents)
+        q = (p - center).abs() - half
+        outside = q.clamp_min(0).norm(dim=-1)
+        inside = q.max(dim=-1).values.clamp_max(0)
+        return outside + inside
+
+    def __repr__(self) -> str:
+        return (
+            f"BoxObstacle(center={self.center}, half_extents={self.half_extents}, "
+            f"position_key={self.position_key!r}, position_indices={self.position_indices})"
+        )
+
+
+class CircleObstacles(Constraint):
+    """Discs (balls) whose centres are read from a context key, as random obstacles are.
+
+    With :math:`p` the selected position, :math:`c_j` the centres and :math:`r` the radius:
+
+    .. math::
+
+        d(s) = \\min_j \\lVert p - c_j \\rVert_2 - r
+
+    Args:
+        radius (float): the obstacles' radius, ``> 0``.
+
+    Keyword Args:
+        centers_key (NestedKey): the entry holding the centres, shape ``[*B, K, D]``.
+            Default ``"obstacles"``.
+        position_key (NestedKey): the entry holding the position. Default ``"observation"``.
+        position_indices (sequence of int): the ``D`` coordinates of ``position_key`` that
+            form the position. Default ``(0, 1)``.
+
+    Reference: the Racecar task of section 4.5.1 of the thesis.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> c = CircleObstacles(radius=0.5)
+        >>> td = TensorDict(
+        ...     {
+        ...         "observation": torch.tensor([[0.0, 0.0, 7.0]]),
+        ...         "obstacles": torch.tensor([[[3.0, 4.0], [1.0, 0.0]]]),
+        ...     },
+        ...     [1],
+        ... )
+        >>> c.distance(td)
+        tensor([0.5000])
+    """
+
+    def __init__(
+        self,
+        radius: float,
+        *,
+        centers_key: NestedKey = "obstacles",
+        position_key: NestedKey = "observation",
+        position_indices: Sequence[int] = (0, 1),
+    ):
+        self.radius = _finite("radius", radius)
+        if self.radius <= 0:
+            raise ValueError(f"radius must be > 0, got {radius}.")
+        self.position_indices = check_indices(position_indices)
+        self.centers_key = centers_key
+        self.position_key = position_key
+        self.in_keys = [position_key, centers_key]
+
+    def distance(self, td: TensorDictBase) -> torch.Tensor:
+        p = select_position(read_key(td, self.position_key, self), self.position_indices)
+        centers = read_key(td, self.centers_key, self)
+        if centers.shape[-1] != p.shape[-1]:
+            raise ValueError(
+                f"{self.centers_key!r} must have shape [*B, K, {p.shape[-1]}], got "
+                f"{tuple(centers.shape)}."
+            )
+        gaps = (p.unsqueeze(-2) - centers).norm(dim=-1) - self.radius
+        return gaps.min(dim=-1).values
+
+    def __repr__(self) -> str:
+        return (
+            f"CircleObstacles(radius={self.radius}, centers_key={self.centers_key!r}, "
+            f"position_key={self.position_key!r}, position_indices={self.position_indices})"
+        )
