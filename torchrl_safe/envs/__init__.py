@@ -3,9 +3,15 @@
 Importing this module registers the gymnasium ids under the ``torchrl_safe/`` namespace.
 """
 
-from torchrl_safe.envs import reacher  # noqa: F401  (registers the task)
+from torchrl_safe.envs import (
+    ant,  # noqa: F401  (registers the task)
+    racecar,  # noqa: F401  (registers the task)
+    reacher,  # noqa: F401  (registers the task)
+)
+from torchrl_safe.envs.ant import SafeAntEnv
 from torchrl_safe.envs.base import TaskSpec
 from torchrl_safe.envs.factory import SAFETY_INFO_KEYS, make_constraint, make_env, make_gym_env
+from torchrl_safe.envs.racecar import SafeRacecarEnv
 from torchrl_safe.envs.reacher import SafeReacherEnv
 from torchrl_safe.envs.registry import TASKS, get_task
 
@@ -18,4 +24,6 @@ __all__ = [
     "make_constraint",
     "SAFETY_INFO_KEYS",
     "SafeReacherEnv",
+    "SafeAntEnv",
+    "SafeRacecarEnv",
 ]

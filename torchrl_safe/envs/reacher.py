@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from gymnasium import spaces
+from gymnasium import spaces, utils
 from gymnasium.envs.mujoco.reacher_v5 import ReacherEnv
 from tensordict import TensorDictBase
 
@@ -18,7 +18,8 @@ __all__ = [
     "reacher_constraint",
     "reacher_reward",
     "reacher_termination",
-    "reacher_fingertip_controller",
+    "reacher_goal_controller",
+    "reacher_inverse_kinematics",
     "REACHER_OBS_DIM",
 ]
 
@@ -27,9 +28,11 @@ LINK_LENGTHS = (0.1, 0.11)
 #: observation layout: cos q0, cos q1, sin q0, sin q1, dq0, dq1, fingertip x, fingertip y.
 REACHER_OBS_DIM = 8
 FINGERTIP = (6, 7)
-#: the default bar: x in [0.04, 0.06], y in [0.05, 0.25] (beyond the arm's 0.21 reach).
-BAR_CENTER = (0.05, 0.15)
-BAR_HALF_EXTENTS = (0.01, 0.1)
+#: the default bar: x in [0.045, 0.075], y in [0.01, 0.25] (past the arm's 0.21 reach). The
+#: arm starts stretched along +x, so reaching a target in the upper left half the short way
+#: round sweeps the fingertip through the bar.
+BAR_CENTER = (0.06, 0.13)
+BAR_HALF_EXTENTS = (0.015, 0.12)
 
 
 def reacher_constraint(bar_center=BAR_CENTER, bar_half_extents=BAR_HALF_EXTENTS) -> BoxObstacle:
@@ -58,19 +61,29 @@ def reacher_termination(td: TensorDictBase) -> torch.Tensor:
     return torch.zeros(obs.shape[:-1], dtype=torch.bool, device=obs.device)
 
 
-def reacher_fingertip_controller(observation: np.ndarray, point, gain: float = 12.0):
-    """A Jacobian-transpose controller driving the fingertip in a straight line to ``point``.
-
-    A scripted policy for tests and demonstrations: it goes straight for ``point`` whatever
-    lies in between.
-    """
-    c0, c1, s0, s1, dq0, dq1, x, y = observation
-    c01, s01 = c0 * c1 - s0 * s1, s0 * c1 + c0 * s1
+def reacher_inverse_kinematics(point, elbow_sign: float = 1.0) -> np.ndarray:
+    """Joint angles (q0, q1) that put the fingertip at ``point`` (clipped to the reach)."""
     l1, l2 = LINK_LENGTHS
-    jac = np.array([[-l1 * s0 - l2 * s01, -l2 * s01], [l1 * c0 + l2 * c01, l2 * c01]])
-    error = np.asarray(point, dtype=np.float64) - np.array([x, y])
-    torque = gain * jac.T @ error / max(np.linalg.norm(error), 0.02) * 0.1
-    torque -= 0.05 * np.array([dq0, dq1])
+    x, y = point
+    cos_q1 = np.clip((x * x + y * y - l1 * l1 - l2 * l2) / (2 * l1 * l2), -1.0, 1.0)
+    q1 = elbow_sign * np.arccos(cos_q1)
+    q0 = np.arctan2(y, x) - np.arctan2(l2 * np.sin(q1), l1 + l2 * np.cos(q1))
+    return np.array([q0, q1])
+
+
+def reacher_goal_controller(observation: np.ndarray, point, kp: float = 4.0, kd: float = 0.5):
+    """A joint-space PD controller that takes the shortest way to put the fingertip at ``point``.
+
+    A scripted policy for tests and demonstrations: it turns the shoulder the short way round
+    towards the inverse-kinematics solution (keeping the current elbow side), whatever lies
+    in between. With the default bar, going to the target this way violates in about a
+    quarter of the episodes (see ``tests/envs/test_reacher.py``).
+    """
+    c0, c1, s0, s1, dq0, dq1 = observation[:6]
+    q = np.array([np.arctan2(s0, c0), np.arctan2(s1, c1)])
+    error = reacher_inverse_kinematics(point, 1.0 if q[1] >= 0 else -1.0) - q
+    error[0] = (error[0] + np.pi) % (2 * np.pi) - np.pi  # the shoulder turns freely
+    torque = kp * error - kd * np.array([dq0, dq1])
     return np.clip(torque, -1.0, 1.0).astype(np.float32)
 
 
@@ -108,6 +121,12 @@ class SafeReacherEnv(ConstrainedTaskMixin, ReacherEnv):
         if target_margin < 0:
             raise ValueError(f"target_margin must be >= 0, got {target_margin}.")
         ReacherEnv.__init__(self)
+        # ReacherEnv recorded its own arguments for pickling; record ours instead
+        utils.EzPickle.__init__(
+            self, constrained, bar_center, bar_half_extents, target_margin, render_mode
+        )
+        # ReacherEnv sets instance metadata listing MuJoCo's render modes; only ours exist here
+        self.metadata = dict(type(self).metadata)
         self.render_mode = render_mode
         self.constrained = bool(constrained)
         self.constraint = reacher_constraint(bar_center, bar_half_extents)
@@ -196,10 +215,10 @@ REACHER = register_task(
         reward_fn=reacher_reward,
         termination_fn=reacher_termination,
         # straight for the middle of the bar / hold the arm where it starts (far from the bar)
-        unsafe_demo=lambda env, obs: reacher_fingertip_controller(
+        unsafe_demo=lambda env, obs: reacher_goal_controller(
             obs["observation"], env.constraint.center
         ),
-        safe_demo=lambda env, obs: reacher_fingertip_controller(obs["observation"], (0.2, -0.02)),
+        safe_demo=lambda env, obs: reacher_goal_controller(obs["observation"], (0.2, -0.02)),
     ),
     entry_point="torchrl_safe.envs.reacher:SafeReacherEnv",
 )
