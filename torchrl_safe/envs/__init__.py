@@ -11,12 +11,14 @@ from torchrl_safe.envs import (
 from torchrl_safe.envs.ant import SafeAntEnv
 from torchrl_safe.envs.base import TaskSpec
 from torchrl_safe.envs.factory import SAFETY_INFO_KEYS, make_constraint, make_env, make_gym_env
+from torchrl_safe.envs.learned_model_env import LearnedModelEnv
 from torchrl_safe.envs.racecar import SafeRacecarEnv
 from torchrl_safe.envs.reacher import SafeReacherEnv
 from torchrl_safe.envs.registry import TASKS, get_task
 
 __all__ = [
     "TASKS",
+    "LearnedModelEnv",
     "TaskSpec",
     "get_task",
     "make_env",

@@ -1,0 +1,97 @@
+"""ChoicePlanner: picks the sub-policy whose imagined future is best; shapes, seeding, errors."""
+
+import pytest
+import torch
+from _point_mass import (
+    WALL,
+    PointMassEnv,
+    PointMassModel,
+    greedy_action,
+    point_mass_reward,
+    point_mass_termination,
+)
+from tensordict.nn import TensorDictModule
+from torchrl.envs import TransformedEnv
+
+from torchrl_safe.envs import LearnedModelEnv
+from torchrl_safe.planners import ChoicePlanner
+from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
+
+
+def policies():
+    free = TensorDictModule(
+        lambda obs, goal: greedy_action({"observation": obs, "goal": goal}),
+        in_keys=["observation", "goal"],
+        out_keys=["action"],
+    )
+    # "safe": brake and steer up, away from the wall's centre line
+    safe = TensorDictModule(
+        lambda obs: torch.stack([-obs[..., 2].clamp(-1, 1), torch.ones_like(obs[..., 0])], dim=-1),
+        in_keys=["observation"],
+        out_keys=["action"],
+    )
+    return free, safe
+
+
+def model_env(real):
+    base = LearnedModelEnv(
+        PointMassModel(),
+        real,
+        reward_fn=point_mass_reward,
+        termination_fn=point_mass_termination,
+        context_keys=["goal"],
+    )
+    env = TransformedEnv(base, ConstraintDistance(WALL))
+    return env.append_transform(PotentialFieldReward(coef=0.05, mode="add", weight=1.0))
+
+
+def test_chooses_free_far_from_the_wall_and_safe_in_front_of_it():
+    real = PointMassEnv()
+    planner = ChoicePlanner(model_env(real), policies(), planning_horizon=10, num_candidates=64)
+    torch.manual_seed(0)
+    td = real.reset()
+    far = planner(td.clone())
+    assert far["choice"].item() == 0  # nothing in the way yet: go for the goal
+    # just in front of the wall, moving fast towards it: the free policy would crash
+    near = td.clone()
+    near["observation"] = torch.tensor([0.7, 0.0, 1.5, 0.0])
+    out = planner(near)
+    assert out["choice"].item() == 1
+    safe_action = policies()[1](near.clone())["action"]
+    torch.testing.assert_close(out["action"], safe_action)
+
+
+def test_keys_shapes_seed_and_plan():
+    real = PointMassEnv()
+    planner = ChoicePlanner(model_env(real), policies(), planning_horizon=5, num_candidates=16)
+    td = real.reset().expand(3).clone()
+    before = td.clone()
+    torch.manual_seed(1)
+    out = planner(td)
+    assert out["choice"].shape == (3,) and out["choice"].dtype == torch.int64
+    assert out["action"].shape == (3, 2)
+    for key in before.keys(True, True):
+        assert torch.equal(out[key], before[key])
+    plan = planner.last_plan
+    assert plan["plan_choices"].shape == (3, 5)
+    assert torch.equal(plan["plan_choices"][:, 0], out["choice"])
+    torch.manual_seed(1)
+    again = planner(before.clone())
+    assert torch.equal(again["choice"], out["choice"])
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"policies": "one"}, "at least two sub-policies"),
+        ({"num_candidates": 1}, "num_candidates must be >= the 2 policies"),
+        ({"planning_horizon": -2}, "planning_horizon must be an int >= 1"),
+    ],
+)
+def test_bad_arguments(kwargs, match):
+    env = model_env(PointMassEnv())
+    args = {"policies": policies(), "planning_horizon": 3, "num_candidates": 8, **kwargs}
+    if args["policies"] == "one":
+        args["policies"] = policies()[:1]
+    with pytest.raises(ValueError, match=match):
+        ChoicePlanner(env, **args)

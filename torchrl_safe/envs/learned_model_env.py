@@ -1,0 +1,243 @@
+"""``LearnedModelEnv``: a learned dynamics model as a batched TorchRL env."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Composite
+from torchrl.envs import EnvBase
+from torchrl.envs.model_based import ModelBasedEnvBase
+
+from torchrl_safe.envs.registry import get_task
+
+__all__ = ["LearnedModelEnv", "ENSEMBLE_MODES"]
+
+#: how an ensemble model is used: a member per trajectory, or the members' mean.
+ENSEMBLE_MODES = ("per_trajectory", "mean")
+
+TensorDictFn = Callable[[TensorDictBase], torch.Tensor]
+
+
+class LearnedModelEnv(ModelBasedEnvBase):
+    """A learned dynamics model as a TorchRL env, with the task's reward and termination.
+
+    One step maps a batch of states and actions to predicted next states,
+
+    .. math::
+
+        \\hat s_{t+1} = \\hat f(s_t, a_t), \\qquad
+        r_t = R(s_t, a_t, \\hat s_{t+1}), \\qquad d_t = D(s_t, a_t, \\hat s_{t+1}),
+
+    where :math:`\\hat f` is the dynamics model and :math:`R`, :math:`D` are the task's torch
+    reward and termination functions (:class:`~torchrl_safe.envs.TaskSpec`), so predicted
+    trajectories are ranked by the real task reward, as PETS-style planners do. Context keys
+    (``goal``, ``obstacles``) are carried forward unchanged. The specs are those of the real env
+    (observation, context keys, action, reward, done), so the transforms of the real env
+    (:class:`~torchrl_safe.transforms.ConstraintDistance`,
+    :class:`~torchrl_safe.transforms.PotentialFieldReward`,
+    :class:`~torchrl_safe.transforms.ViolationCounter`) run unchanged on top of it, on
+    predicted states.
+
+    The env is not batch-locked: it steps tensordicts of any batch size, e.g. the ``N``
+    candidate trajectories of a planner. :meth:`reset` starts from the states given in the
+    tensordict (a planner copies one real state ``N`` times); without states it draws them from
+    ``initial_states`` (real states, e.g. from a replay buffer).
+
+    With an ensemble (``dynamics_model.ensemble_size > 1``), ``ensemble_mode="per_trajectory"``
+    draws a member per trajectory at reset (the ``"ensemble_member"`` entry, carried through the
+    episode; PETS's TS-:math:`\\infty`) unless the reset tensordict gives it; a planner that
+    wants all members replicates its candidates once per member and sets the entry itself.
+    ``ensemble_mode="mean"`` steps with the members' mean.
+
+    Args:
+        dynamics_model (DynamicsModel): the model; it must offer
+            ``predict(observation, action, member=None, member_mode=None)`` returning
+            ``(next_observation, variance)``, and ``ensemble_size``.
+        base_env (EnvBase): the real env whose specs are copied (any env of
+            :func:`~torchrl_safe.envs.make_env` works).
+
+    Keyword Args:
+        task (str): the task whose ``reward_fn``, ``termination_fn`` and ``context_keys`` are
+            used; or give those three directly.
+        reward_fn, termination_fn: torch functions of a transition tensordict.
+        context_keys (sequence of NestedKey): entries copied unchanged from step to step.
+        observation_key (NestedKey): the entry the model predicts. Default ``"observation"``.
+        ensemble_mode (str): ``"per_trajectory"`` (default) or ``"mean"``.
+        initial_states (TensorDictBase): real states to draw from when :meth:`reset` is given
+            none. Must hold the observation and context keys.
+        batch_size (torch.Size): the default batch size. Default ``[]``.
+        device: the env's device. Default: the model's.
+
+    Reference: Algorithm 3 of the thesis (the learned dynamics :math:`\\hat f` used by MPC in
+    Steps II and III).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_safe.envs import make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> real = make_env("reacher", seed=0)
+        >>> model = DynamicsModel(8, 2, hidden_sizes=(32,))
+        >>> starts = real.rollout(10)
+        >>> env = LearnedModelEnv(model, real, task="reacher", initial_states=starts)
+        >>> check_env_specs(env)
+        >>> td = env.reset(starts[0].expand(5).clone())  # 5 copies of one real state
+        >>> env.rollout(4, auto_reset=False, tensordict=td)["next", "reward"].shape
+        torch.Size([5, 4, 1])
+    """
+
+    def __init__(
+        self,
+        dynamics_model,
+        base_env: EnvBase,
+        *,
+        task: str | None = None,
+        reward_fn: TensorDictFn | None = None,
+        termination_fn: TensorDictFn | None = None,
+        context_keys: Sequence[NestedKey] | None = None,
+        observation_key: NestedKey = "observation",
+        ensemble_mode: str = "per_trajectory",
+        initial_states: TensorDictBase | None = None,
+        batch_size: torch.Size | Sequence[int] | None = None,
+        device=None,
+    ):
+        if task is not None:
+            spec = get_task(task)
+            reward_fn = spec.reward_fn if reward_fn is None else reward_fn
+            termination_fn = spec.termination_fn if termination_fn is None else termination_fn
+            context_keys = spec.context_keys if context_keys is None else context_keys
+        if reward_fn is None or termination_fn is None:
+            raise ValueError(
+                "LearnedModelEnv needs the task's reward and termination: give task= (one of "
+                "the registered names) or both reward_fn= and termination_fn=."
+            )
+        if ensemble_mode not in ENSEMBLE_MODES:
+            raise ValueError(
+                f"ensemble_mode must be one of {ENSEMBLE_MODES}, got {ensemble_mode!r}."
+            )
+        if not hasattr(dynamics_model, "predict"):
+            raise TypeError(
+                "dynamics_model must offer predict(observation, action, member=None, "
+                f"member_mode=None), as DynamicsModel does; got {type(dynamics_model).__name__}."
+            )
+        if device is None:
+            param = next(iter(dynamics_model.parameters()), None)
+            device = param.device if param is not None else base_env.device
+        batch_size = torch.Size([] if batch_size is None else batch_size)
+        super().__init__(dynamics_model, device=device, batch_size=batch_size)
+        self.reward_fn = reward_fn
+        self.termination_fn = termination_fn
+        self.observation_key = observation_key
+        self.context_keys = list(context_keys or ())
+        self.ensemble_mode = ensemble_mode
+        self.member_key = "ensemble_member"
+        self.ensemble_size = int(getattr(dynamics_model, "ensemble_size", 1))
+        self._set_specs(base_env)
+        self.initial_states = None
+        if initial_states is not None:
+            missing = [k for k in self.state_keys if k not in initial_states.keys(True)]
+            if missing:
+                raise KeyError(f"initial_states lacks the entries {missing} that a state needs.")
+            states = initial_states.select(*self.state_keys).reshape(-1).to(self.device).clone()
+            states.names = None  # a rollout's "time" name must not leak into reset states
+            self.initial_states = states
+
+    @property
+    def state_keys(self) -> list[NestedKey]:
+        """The entries that make a state: the observation and the context keys."""
+        return [self.observation_key, *self.context_keys]
+
+    @property
+    def uses_members(self) -> bool:
+        return self.ensemble_size > 1 and self.ensemble_mode == "per_trajectory"
+
+    def _set_specs(self, base_env: EnvBase) -> None:
+        observation = base_env.observation_spec
+        missing = [k for k in self.state_keys if k not in observation.keys(True)]
+        if missing:
+            raise KeyError(
+                f"base_env's observation spec lacks {missing}; it has "
+                f"{list(observation.keys(True, True))}."
+            )
+        # keep only what a model predicts or carries: the transforms on top add their own keys
+        obs_spec = Composite(
+            {k: observation[k].clone() for k in self.state_keys}, shape=observation.shape
+        )
+        if self.uses_members:
+            obs_spec[self.member_key] = Bounded(
+                0, self.ensemble_size - 1, shape=(), dtype=torch.int64
+            )
+        batch = self.batch_size
+
+        def expand(spec):
+            spec = spec.clone().to(self.device)
+            return spec.expand(*batch, *spec.shape) if batch else spec
+
+        self.observation_spec = expand(obs_spec)
+        # the same entries as a state: a reset given states keeps them (TransformedEnv passes
+        # only state entries on to the base env's reset), and steps read them
+        self.state_spec = expand(obs_spec)
+        self.action_spec = expand(base_env.full_action_spec[base_env.action_key])
+        self.reward_spec = expand(base_env.full_reward_spec[base_env.reward_key])
+        done = base_env.full_done_spec
+        self.done_spec = expand(
+            Composite({k: done[k].clone() for k in done.keys()}, shape=done.shape)
+        )
+
+    # -- stepping -------------------------------------------------------------------------
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        observation = tensordict.get(self.observation_key)
+        action = tensordict.get(self.action_key)
+        member = tensordict.get(self.member_key, None) if self.uses_members else None
+        mode = "index" if member is not None else ("mean" if self.ensemble_size > 1 else None)
+        next_obs, _ = self.world_model.predict(observation, action, member=member, member_mode=mode)
+        out = TensorDict(
+            {self.observation_key: next_obs}, tensordict.batch_size, device=self.device
+        )
+        for key in self.context_keys:
+            out.set(key, tensordict.get(key))
+        if member is not None:
+            out.set(self.member_key, member)
+        transition = tensordict.select(*self.state_keys, self.action_key, strict=False)
+        transition.set("next", out.select(*self.state_keys))
+        reward = self.reward_fn(transition)
+        terminated = self.termination_fn(transition)
+        out.set("reward", reward.reshape(*tensordict.batch_size, 1))
+        terminated = terminated.reshape(*tensordict.batch_size, 1)
+        out.set("terminated", terminated)
+        out.set("done", terminated.clone())
+        if "truncated" in self.done_spec.keys():
+            out.set("truncated", torch.zeros_like(terminated))
+        return out
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        given = tensordict is not None and self.observation_key in tensordict.keys(True)
+        if given:
+            batch = tensordict.batch_size
+            state = tensordict.select(*self.state_keys).clone()
+            missing = [k for k in self.state_keys if k not in state.keys(True)]
+            if missing:
+                raise KeyError(f"LearnedModelEnv.reset: the given states lack {missing}.")
+        else:
+            if self.initial_states is None:
+                raise ValueError(
+                    "LearnedModelEnv.reset needs the start states in the tensordict "
+                    f"({self.state_keys}) or initial_states= at construction."
+                )
+            batch = tensordict.batch_size if tensordict is not None else self.batch_size
+            n = self.initial_states.shape[0]
+            index = torch.randint(n, batch, device=self.device)
+            state = self.initial_states[index.reshape(-1)].reshape(batch)
+        if self.uses_members:
+            member = tensordict.get(self.member_key, None) if tensordict is not None else None
+            if member is None:
+                member = torch.randint(self.ensemble_size, batch, device=self.device)
+            state.set(self.member_key, member)
+        for key, spec in self.full_done_spec.items():
+            state.set(
+                key, torch.zeros(*batch, *spec.shape[len(self.batch_size) :], dtype=spec.dtype)
+            )
+        return state.to(self.device)

@@ -1,0 +1,18 @@
+"""Learned dynamics of Step I: :class:`DynamicsModel` and its :class:`DynamicsTrainer`.
+
+The model predicts the next observation from (observation, action) through a normalised state
+delta, optionally as an ensemble or a Gaussian; the trainer fits it on real transitions with a
+held-out split and early stopping (thesis chapter 3, Algorithm 3 line 3).
+"""
+
+from torchrl_safe.models.dynamics import MEMBER_MODES, DynamicsModel, EnsembleLinear
+from torchrl_safe.models.trainer import DynamicsTrainer, train_val_gap, transitions_from
+
+__all__ = [
+    "DynamicsModel",
+    "DynamicsTrainer",
+    "EnsembleLinear",
+    "MEMBER_MODES",
+    "train_val_gap",
+    "transitions_from",
+]

@@ -1,0 +1,187 @@
+"""MPC over choice sequences between sub-policies (thesis 4.4.3, Algorithm 3 lines 19-25)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.planners import MPCPlannerBase
+
+from torchrl_safe.planners.imagination import imagine
+from torchrl_safe.planners.random_shooting import expand_candidates, positive_int
+
+__all__ = ["ChoicePlanner"]
+
+
+class ChoicePlanner(MPCPlannerBase):
+    """MPC whose decision is which sub-policy acts: the best of M sampled choice sequences.
+
+    ``num_candidates`` sequences of choices :math:`m^j_{t..t+k-1} \\in \\{0, .., P-1\\}` (for the
+    mixture of the thesis, 0 = FREE and 1 = SAFE) are sampled; at each imagined step the action
+    is that of the chosen sub-policy on the predicted state, :math:`a^j_{t+i} =
+    \\pi_{m^j_{t+i}}(\\hat s^j_{t+i})`. The sequences are ranked by their predicted return
+    (with the Step III reward, task reward plus weighted potential field), and the first choice
+    of the best one, :math:`m^*_t`, is returned with its action (the chosen sub-policy's action
+    at the real state). The first ``P`` candidates are the constant sequences (always FREE,
+    always SAFE) when ``include_constant=True``, so that sticking to one sub-policy is always
+    among the options.
+
+    The output tensordict gets ``action`` and ``choice`` (int64, shape ``[*B]``); the best
+    choice sequence, its actions, return and smallest predicted constraint distance are kept
+    in :attr:`last_plan`.
+
+    Args:
+        env (EnvBase): a batch-unlocked env to plan in, usually a transformed
+            :class:`~torchrl_safe.envs.LearnedModelEnv`.
+        policies (sequence of TensorDictModuleBase): the sub-policies, each writing
+            ``action_key``; at least two.
+        planning_horizon (int): ``k``.
+        num_candidates (int): ``M``, choice sequences per call (at least ``P`` with
+            ``include_constant``).
+
+    Keyword Args:
+        choice_key (NestedKey): where the first choice is written. Default ``"choice"``.
+        include_constant (bool): include the ``P`` constant sequences. Default ``True``.
+        deterministic_policies (bool): run the sub-policies under
+            ``ExplorationType.DETERMINISTIC`` while planning. Default ``True``.
+        action_key, reward_key, done_key, distance_key: as in
+            :class:`~torchrl_safe.planners.RandomShootingPlanner`.
+
+    Reference: Algorithm 3 (lines 17-25) and section 4.4.3 of the thesis.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl_safe.envs import LearnedModelEnv, make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> real = make_env("reacher", seed=0)
+        >>> model = DynamicsModel(8, 2, hidden_sizes=(32,))
+        >>> model_env = LearnedModelEnv(model, real, task="reacher")
+        >>> free = TensorDictModule(torch.nn.Linear(8, 2), ["observation"], ["action"])
+        >>> safe = TensorDictModule(torch.nn.Linear(8, 2), ["observation"], ["action"])
+        >>> planner = ChoicePlanner(model_env, [free, safe], planning_horizon=5, num_candidates=64)
+        >>> td = planner(real.reset())
+        >>> td["choice"].item() in (0, 1), td["action"].shape
+        (True, torch.Size([2]))
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        policies: Sequence[TensorDictModuleBase],
+        planning_horizon: int,
+        num_candidates: int,
+        *,
+        choice_key: NestedKey = "choice",
+        include_constant: bool = True,
+        deterministic_policies: bool = True,
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = "reward",
+        done_key: NestedKey = "done",
+        distance_key: NestedKey | None = "constraint_distance",
+    ):
+        super().__init__(env, action_key=action_key)
+        policies = list(policies)
+        if len(policies) < 2:
+            raise ValueError(f"policies must hold at least two sub-policies, got {len(policies)}.")
+        self.policies = torch.nn.ModuleList(policies)
+        self.planning_horizon = positive_int("planning_horizon", planning_horizon)
+        self.num_candidates = positive_int("num_candidates", num_candidates)
+        self.include_constant = bool(include_constant)
+        if self.include_constant and self.num_candidates < len(policies):
+            raise ValueError(
+                f"num_candidates must be >= the {len(policies)} policies when include_constant "
+                f"is set, got {num_candidates}."
+            )
+        self.deterministic_policies = bool(deterministic_policies)
+        self.choice_key = choice_key
+        self.action_key = action_key
+        self.reward_key = reward_key
+        self.done_key = done_key
+        self.distance_key = distance_key
+        self.out_keys = [*self.out_keys, choice_key]
+        self.last_plan: TensorDictBase | None = None
+
+    def _sample_choices(self, batch: torch.Size, device) -> torch.Tensor:
+        p, m, k = len(self.policies), self.num_candidates, self.planning_horizon
+        choices = torch.randint(p, (*batch, m, k), device=device)
+        if self.include_constant:
+            constant = torch.arange(p, device=device).unsqueeze(-1).expand(p, k)
+            choices[..., :p, :] = constant
+        return choices
+
+    def _policy_actions(self, state: TensorDictBase) -> torch.Tensor:
+        """Every sub-policy's action on ``state``: ``[*batch, P, *action_shape]``."""
+        actions = []
+        exploration = (
+            ExplorationType.DETERMINISTIC if self.deterministic_policies else ExplorationType.RANDOM
+        )
+        with set_exploration_type(exploration):
+            for policy in self.policies:
+                sub = state.select(*policy.in_keys, strict=False).clone(False)
+                actions.append(policy(sub).get(self.action_key))
+        return torch.stack(actions, dim=state.batch_dims)
+
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        batch = td.batch_size
+        action_dims = len(self.action_spec.shape)
+        with torch.no_grad():
+            choices = self._sample_choices(batch, td.device)
+            start = expand_candidates(self.env, td, self.num_candidates)
+
+            def action_fn(t, state):
+                options = self._policy_actions(state)  # [*B, M, P, *A]
+                index = choices[..., t].reshape(*choices.shape[:-1], 1, *(1,) * action_dims)
+                index = index.expand(
+                    *options.shape[: -1 - action_dims], 1, *options.shape[-action_dims:]
+                )
+                return options.gather(-1 - action_dims, index).squeeze(-1 - action_dims)
+
+            imagined = imagine(
+                self.env,
+                start,
+                self.planning_horizon,
+                action_fn,
+                action_key=self.action_key,
+                reward_key=self.reward_key,
+                done_key=self.done_key,
+                distance_key=self.distance_key,
+            )
+            returns = imagined.returns()  # [*B, M]
+            best = returns.argmax(-1)
+            pick = best.reshape(*batch, 1, 1)
+            best_choices = choices.gather(len(batch), pick.expand(*batch, 1, self.planning_horizon))
+            best_choices = best_choices.squeeze(len(batch))
+            actions = imagined.actions
+            index = pick.reshape(*batch, 1, 1, *(1,) * action_dims).expand(
+                *batch, 1, *actions.shape[len(batch) + 1 :]
+            )
+            plan = actions.gather(len(batch), index).squeeze(len(batch))
+            best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+            distance = imagined.min_distance()
+            if distance is None:
+                min_distance = torch.full_like(best_return, torch.inf)
+            else:
+                min_distance = distance.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+        self.last_plan = TensorDict(
+            {
+                "plan_choices": best_choices,
+                "plan_actions": plan,
+                "plan_return": best_return,
+                "plan_min_distance": min_distance,
+            },
+            batch,
+        )
+        return plan[..., 0, :]
+
+    def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs):
+        action = self.action_spec.project(self.planning(tensordict))
+        out = tensordict if tensordict_out is None else tensordict_out
+        out.set(self.action_key, action)
+        out.set(self.choice_key, self.last_plan["plan_choices"][..., 0])
+        return out

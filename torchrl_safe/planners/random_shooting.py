@@ -1,0 +1,227 @@
+"""Random-shooting MPC (thesis section 4.4.2, Algorithm 3 lines 9-11)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.planners import MPCPlannerBase
+
+from torchrl_safe.planners.imagination import Imagined, imagine
+
+__all__ = ["RandomShootingPlanner", "expand_candidates", "positive_int"]
+
+
+def positive_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
+    return value
+
+
+def expand_candidates(
+    env: EnvBase, td: TensorDictBase, num_candidates: int, members: int = 1
+) -> TensorDictBase:
+    """Copies each state of ``td`` (batch ``[*B]``) to ``[*B, members * num_candidates]``.
+
+    Only the entries the env's states are made of are copied. With ``members > 1`` the
+    candidates are laid out member-major and each copy is given its ``"ensemble_member"``.
+    """
+    keys = [k for k in env.observation_spec.keys(True, True) if k in td.keys(True, True)]
+    state = td.select(*keys)
+    n = members * num_candidates
+    out = state.unsqueeze(-1).expand(*td.batch_size, n).clone()
+    if members > 1:
+        member = torch.arange(members, device=td.device).repeat_interleave(num_candidates)
+        out.set("ensemble_member", member.expand(*td.batch_size, n).clone())
+    return out
+
+
+class RandomShootingPlanner(MPCPlannerBase):
+    """Random-shooting model-predictive control: the best of N sampled action sequences.
+
+    From the current state :math:`s_t`, ``num_candidates`` sequences of ``planning_horizon``
+    actions are sampled (uniformly in the action spec, or from a proposal policy plus
+    Gaussian noise), rolled through the model env, and ranked by their predicted return
+
+    .. math::
+
+        J(\\tau_j) = \\sum_{i=1}^{k} r(\\hat s^j_{t+i-1}, a^j_{t+i-1}, \\hat s^j_{t+i}),
+
+    ignoring rewards after a predicted ``done``; the first action of the best sequence
+    :math:`\\tau^*` is returned. With a potential-field reward
+    (:class:`~torchrl_safe.transforms.PotentialFieldReward`) on the model env this is the
+    safeguarding expert of Step II.
+
+    The best plan, its predicted return and its smallest predicted constraint distance are kept
+    in :attr:`last_plan` (and written to the output tensordict when ``write_plan=True``), so a
+    caller can execute the plan open loop while it is predicted safe for all its steps
+    (section 4.4.2).
+
+    With an ensemble model (``ensemble_members=E > 1`` and a
+    :class:`~torchrl_safe.envs.LearnedModelEnv` in ``"per_trajectory"`` mode) every candidate is
+    rolled through each of the ``E`` members; ``pessimistic=True`` then scores a candidate by
+    its worst member's return and its safety by the worst member's distance (otherwise by the
+    members' mean return).
+
+    The imagined steps skip ``EnvBase.step``'s bookkeeping but not its semantics: the model,
+    the task's reward and termination and every transform on the env run as in ``env.step``
+    (see :func:`~torchrl_safe.planners.imagine`).
+
+    Args:
+        env (EnvBase): a batch-unlocked env to plan in, usually a transformed
+            :class:`~torchrl_safe.envs.LearnedModelEnv`.
+        planning_horizon (int): ``k``, actions per sequence.
+        num_candidates (int): ``N``, sequences per planning call.
+
+    Keyword Args:
+        proposal (TensorDictModuleBase): a policy whose actions (on the imagined states, plus
+            noise) form the candidate sequences instead of uniform samples.
+        proposal_noise (float): standard deviation of the Gaussian noise added to the
+            proposal's actions, in action units. Default 0.3.
+        ensemble_members (int): members to roll every candidate through. Default 1.
+        pessimistic (bool): rank by the worst member (see above). Default ``False``.
+        action_key, reward_key, done_key (NestedKey): the env's keys.
+        distance_key (NestedKey): the constraint distance on the env's output (written by a
+            :class:`~torchrl_safe.transforms.ConstraintDistance`); ``None`` to ignore safety.
+        write_plan (bool): also write ``plan_actions`` ``[*B, k, *A]``, ``plan_return`` and
+            ``plan_min_distance`` ``[*B]`` to the output tensordict. Default ``False``.
+
+    Reference: Algorithm 3 (lines 5-13) and section 4.4.2 of the thesis.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
+        >>> real = make_env("reacher", seed=0)
+        >>> model_env = TransformedEnv(
+        ...     LearnedModelEnv(DynamicsModel(8, 2, hidden_sizes=(32,)), real, task="reacher"),
+        ...     ConstraintDistance(make_constraint("reacher")),
+        ... )
+        >>> model_env = model_env.append_transform(PotentialFieldReward(coef=1e-4))
+        >>> planner = RandomShootingPlanner(model_env, planning_horizon=5, num_candidates=100)
+        >>> td = planner(real.reset())
+        >>> td["action"].shape, planner.last_plan["plan_actions"].shape
+        (torch.Size([2]), torch.Size([5, 2]))
+    """
+
+    def __init__(
+        self,
+        env: EnvBase,
+        planning_horizon: int,
+        num_candidates: int,
+        *,
+        proposal: TensorDictModuleBase | None = None,
+        proposal_noise: float = 0.3,
+        ensemble_members: int = 1,
+        pessimistic: bool = False,
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = "reward",
+        done_key: NestedKey = "done",
+        distance_key: NestedKey | None = "constraint_distance",
+        write_plan: bool = False,
+    ):
+        super().__init__(env, action_key=action_key)
+        self.planning_horizon = positive_int("planning_horizon", planning_horizon)
+        self.num_candidates = positive_int("num_candidates", num_candidates)
+        self.ensemble_members = positive_int("ensemble_members", ensemble_members)
+        if not proposal_noise >= 0:
+            raise ValueError(f"proposal_noise must be >= 0, got {proposal_noise!r}.")
+        self.proposal = proposal
+        self.proposal_noise = float(proposal_noise)
+        self.pessimistic = bool(pessimistic)
+        self.action_key = action_key
+        self.reward_key = reward_key
+        self.done_key = done_key
+        self.distance_key = distance_key
+        self.write_plan = bool(write_plan)
+        self.last_plan: TensorDictBase | None = None
+        if write_plan:
+            self.out_keys = [*self.out_keys, "plan_actions", "plan_return", "plan_min_distance"]
+
+    # -- candidate actions ------------------------------------------------------------------
+    def _sample_actions(self, batch: torch.Size) -> torch.Tensor:
+        shape = (*batch, self.num_candidates, self.planning_horizon)
+        return self.action_spec.rand(torch.Size(shape))
+
+    def _proposal_action(self, td: TensorDictBase) -> torch.Tensor:
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            action = self.proposal(td.select(*self.proposal.in_keys, strict=False).clone(False))
+        action = action.get(self.action_key)
+        noisy = action + self.proposal_noise * torch.randn_like(action)
+        return self.action_spec.project(noisy)
+
+    def _imagine(self, td: TensorDictBase) -> Imagined:
+        batch, n, members = td.batch_size, self.num_candidates, self.ensemble_members
+        start = expand_candidates(self.env, td, n, members)
+        if self.proposal is None:
+            sequences = self._sample_actions(batch)
+            if members > 1:  # the same sequences for every member
+                sequences = sequences.repeat(
+                    *(1,) * len(batch), members, 1, *(1,) * len(self.action_spec.shape)
+                )
+
+            def action_fn(t, _):
+                return sequences[..., t, :]
+        else:
+
+            def action_fn(t, state):
+                return self._proposal_action(state)
+
+        return imagine(
+            self.env,
+            start,
+            self.planning_horizon,
+            action_fn,
+            action_key=self.action_key,
+            reward_key=self.reward_key,
+            done_key=self.done_key,
+            distance_key=self.distance_key,
+        )
+
+    def _score(self, imagined: Imagined, batch: torch.Size):
+        """Per-candidate return, minimum distance and actions, members folded."""
+        n, members = self.num_candidates, self.ensemble_members
+        returns = imagined.returns()
+        distance = imagined.min_distance()
+        actions = imagined.actions
+        if members > 1:
+            returns = returns.unflatten(-1, (members, n))
+            returns = returns.amin(-2) if self.pessimistic else returns.mean(-2)
+            if distance is not None:
+                distance = distance.unflatten(-1, (members, n)).amin(-2)
+            # candidates share their sequences across members only without a proposal
+            actions = actions.unflatten(len(batch), (members, n)).select(len(batch), 0)
+        return returns, distance, actions
+
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        batch = td.batch_size
+        with torch.no_grad():
+            imagined = self._imagine(td)
+            returns, distance, actions = self._score(imagined, batch)
+            best = returns.argmax(-1)
+            index = best.reshape(*batch, 1, *(1,) * (actions.dim() - len(batch) - 1))
+            index = index.expand(*batch, 1, *actions.shape[len(batch) + 1 :])
+            plan = actions.gather(len(batch), index).squeeze(len(batch))
+            best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+            if distance is None:
+                min_distance = torch.full_like(best_return, torch.inf)
+            else:
+                min_distance = distance.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+        self.last_plan = TensorDict(
+            {"plan_actions": plan, "plan_return": best_return, "plan_min_distance": min_distance},
+            batch,
+        )
+        return plan[..., 0, :]
+
+    def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs):
+        action = self.action_spec.project(self.planning(tensordict))
+        out = tensordict if tensordict_out is None else tensordict_out
+        out.set(self.action_key, action)
+        if self.write_plan:
+            out.update(self.last_plan)
+        return out
