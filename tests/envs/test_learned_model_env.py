@@ -122,3 +122,19 @@ def test_bad_arguments():
         LearnedModelEnv(model, real, task="hopper")
     with pytest.raises(KeyError, match="lacks"):
         LearnedModelEnv(model, real, task="racecar")  # reacher's specs have no obstacles
+
+
+def test_rollout_past_a_predicted_done_without_initial_states():
+    # TorchRL planners keep rolling after a predicted done: the model env must reset those
+    # trajectories itself (the ant terminates when its predicted height leaves [0.2, 1])
+    real = make_env("ant", seed=0)
+    model = DynamicsModel(29, 8, hidden_sizes=(8,))
+    env = LearnedModelEnv(model, real, task="ant")
+    start = real.reset().expand(4).clone()
+    start["observation"][:2, 2] = 5.0  # far too high: terminated at the first step
+    td = env.reset(start.select("observation"))
+    rollout = env.rollout(3, auto_reset=False, tensordict=td, break_when_any_done=False)
+    assert rollout["next", "terminated"][:2, 0].all()
+    assert rollout.batch_size == (4, 3)
+    with pytest.raises(ValueError, match="needs the start states"):
+        env.reset()

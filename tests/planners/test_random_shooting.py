@@ -191,3 +191,20 @@ def test_imagined_done_masks_later_rewards():
     dones = torch.tensor([[False, True, False, True], [False, False, False, False]])
     assert mask_after_done(rewards, dones).tolist() == [[1, 1, 0, 0], [1, 1, 1, 1]]
     assert TensorDict({}, []).is_empty()
+
+
+def test_batched_and_step_by_step_imagination_agree():
+    from torchrl_safe.planners import pointwise_model_env
+
+    real, env = reacher_model_env()
+    assert pointwise_model_env(env) is not None
+    # a stateful transform (its own _step) makes imagine fall back to stepping the env
+    stepped = env.append_transform(ViolationCounter())
+    assert pointwise_model_env(stepped) is None
+    start = real.reset().select("observation", "goal").expand(6).clone()
+    actions = env.action_spec.rand(torch.Size([6, 4]))
+    fast = imagine(reacher_model_env()[1], start.clone(), 4, lambda t, _: actions[:, t])
+    slow = imagine(stepped, stepped.reset(start.clone()), 4, lambda t, _: actions[:, t])
+    torch.testing.assert_close(fast.rewards, slow.rewards)
+    torch.testing.assert_close(fast.distances, slow.distances)
+    assert torch.equal(fast.dones, slow.dones)

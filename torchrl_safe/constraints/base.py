@@ -30,7 +30,29 @@ def select_position(value: torch.Tensor, indices: tuple[int, ...]) -> torch.Tens
             f"position_indices={indices} do not fit an entry whose last dimension is "
             f"{value.shape[-1]}."
         )
+    first = indices[0]
+    if indices == tuple(range(first, first + len(indices))):
+        return value[..., first : first + len(indices)]  # a view: no gather on the hot path
     return value[..., list(indices)]
+
+
+class ConstantCache:
+    """Geometric constants as tensors, made once per (dtype, device) rather than per call."""
+
+    def __init__(self, **values):
+        self.values = values
+        self._cache: dict = {}
+
+    def get(self, like: torch.Tensor) -> dict[str, torch.Tensor]:
+        key = (like.dtype, like.device)
+        found = self._cache.get(key)
+        if found is None:
+            found = {
+                k: torch.as_tensor(v, dtype=like.dtype, device=like.device)
+                for k, v in self.values.items()
+            }
+            self._cache[key] = found
+        return found
 
 
 def check_indices(position_indices: Sequence[int], dims: int | None = None) -> tuple[int, ...]:

@@ -9,7 +9,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-from torchrl_safe.constraints.base import Constraint, check_indices, read_key, select_position
+from torchrl_safe.constraints.base import (
+    ConstantCache,
+    Constraint,
+    check_indices,
+    read_key,
+    select_position,
+)
 
 __all__ = ["ParallelBarriers", "BoxObstacle", "CircleObstacles"]
 
@@ -160,12 +166,12 @@ class BoxObstacle(Constraint):
         self.position_indices = check_indices(position_indices, len(self.center))
         self.position_key = position_key
         self.in_keys = [position_key]
+        self._constants = ConstantCache(center=self.center, half=self.half_extents)
 
     def distance(self, td: TensorDictBase) -> torch.Tensor:
         p = select_position(read_key(td, self.position_key, self), self.position_indices)
-        center = p.new_tensor(self.center)
-        half = p.new_tensor(self.half_extents)
-        q = (p - center).abs() - half
+        constants = self._constants.get(p)
+        q = (p - constants["center"]).abs() - constants["half"]
         outside = q.clamp_min(0).norm(dim=-1)
         inside = q.max(dim=-1).values.clamp_max(0)
         return outside + inside

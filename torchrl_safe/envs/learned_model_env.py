@@ -44,7 +44,10 @@ class LearnedModelEnv(ModelBasedEnvBase):
     The env is not batch-locked: it steps tensordicts of any batch size, e.g. the ``N``
     candidate trajectories of a planner. :meth:`reset` starts from the states given in the
     tensordict (a planner copies one real state ``N`` times); without states it draws them from
-    ``initial_states`` (real states, e.g. from a replay buffer).
+    ``initial_states`` (real states, e.g. from a replay buffer). Without either, only the
+    automatic partial resets of a rollout that continues past a predicted ``done`` are
+    possible; they restart the finished trajectories from zero states (planners ignore what
+    follows a ``done``).
 
     With an ensemble (``dynamics_model.ensemble_size > 1``), ``ensemble_mode="per_trajectory"``
     draws a member per trajectory at reset (the ``"ensemble_member"`` entry, carried through the
@@ -188,30 +191,47 @@ class LearnedModelEnv(ModelBasedEnvBase):
         )
 
     # -- stepping -------------------------------------------------------------------------
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        observation = tensordict.get(self.observation_key)
-        action = tensordict.get(self.action_key)
+    def predict_next(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The model's next observation for the states and actions of ``tensordict``."""
         member = tensordict.get(self.member_key, None) if self.uses_members else None
         mode = "index" if member is not None else ("mean" if self.ensemble_size > 1 else None)
-        next_obs, _ = self.world_model.predict(observation, action, member=member, member_mode=mode)
-        out = TensorDict(
-            {self.observation_key: next_obs}, tensordict.batch_size, device=self.device
+        next_obs, _ = self.world_model.predict(
+            tensordict.get(self.observation_key),
+            tensordict.get(self.action_key),
+            member=member,
+            member_mode=mode,
         )
-        for key in self.context_keys:
-            out.set(key, tensordict.get(key))
-        if member is not None:
-            out.set(self.member_key, member)
-        transition = tensordict.select(*self.state_keys, self.action_key, strict=False)
-        transition.set("next", out.select(*self.state_keys))
-        reward = self.reward_fn(transition)
-        terminated = self.termination_fn(transition)
-        out.set("reward", reward.reshape(*tensordict.batch_size, 1))
-        terminated = terminated.reshape(*tensordict.batch_size, 1)
-        out.set("terminated", terminated)
-        out.set("done", terminated.clone())
+        return next_obs
+
+    def task_outputs(self, transition: TensorDictBase) -> TensorDictBase:
+        """Writes ``reward``, ``terminated``, ``done`` (and ``truncated``) into ``"next"``.
+
+        ``transition`` holds the states, actions and predicted next states of any batch shape
+        (one step of ``N`` candidates, or ``N x k`` steps at once).
+        """
+        next_td = transition.get("next")
+        batch = transition.batch_size
+        next_td.set("reward", self.reward_fn(transition).reshape(*batch, 1))
+        terminated = self.termination_fn(transition).reshape(*batch, 1)
+        next_td.set("terminated", terminated)
+        next_td.set("done", terminated.clone())
         if "truncated" in self.done_spec.keys():
-            out.set("truncated", torch.zeros_like(terminated))
-        return out
+            next_td.set("truncated", torch.zeros_like(terminated))
+        return transition
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        out = TensorDict(
+            {self.observation_key: self.predict_next(tensordict)}, batch, device=self.device
+        )
+        carried = self.context_keys + ([self.member_key] if self.uses_members else [])
+        for key in carried:
+            value = tensordict.get(key, None)
+            if value is not None:
+                out.set(key, value)
+        transition = tensordict.select(*self.state_keys, self.action_key, strict=False)
+        transition.set("next", out)
+        return self.task_outputs(transition).get("next")
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         given = tensordict is not None and self.observation_key in tensordict.keys(True)
@@ -221,6 +241,13 @@ class LearnedModelEnv(ModelBasedEnvBase):
             missing = [k for k in self.state_keys if k not in state.keys(True)]
             if missing:
                 raise KeyError(f"LearnedModelEnv.reset: the given states lack {missing}.")
+        elif self.initial_states is None and tensordict is not None and "_reset" in tensordict:
+            # an automatic partial reset inside a rollout (TorchRL's planners keep rolling
+            # trajectories past a predicted done and mask their later rewards): restart the
+            # finished ones from zero states, since no real state is at hand
+            batch = tensordict.batch_size
+            state = self.observation_spec.zero(batch[: len(batch) - len(self.batch_size)])
+            state = state.select(*self.state_keys)
         else:
             if self.initial_states is None:
                 raise ValueError(

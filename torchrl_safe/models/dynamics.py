@@ -488,7 +488,10 @@ class DynamicsModel(TensorDictModuleBase):
         if mode in ("all", "mean"):
             mean, log_var = self.ensemble_forward(x)
             var = None if log_var is None else log_var.exp()
-            if mode == "mean":
+            if mode == "mean" and E == 1:  # nothing to average: skip the reduction's copy
+                mean = mean[0]
+                var = None if var is None else var[0]
+            elif mode == "mean":
                 if var is not None:
                     # Moments of the equal-weight mixture: aleatoric plus epistemic spread,
                     # written as a sum of two non-negative terms to stay >= 0 under rounding.

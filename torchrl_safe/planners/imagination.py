@@ -3,10 +3,19 @@
 ``EnvBase.step`` re-checks specs, completes done flags and copies the step into a ``"next"``
 sub-tensordict; ``rollout`` then stacks a whole tensordict per step. A planner needs none of
 that: it needs the summed reward, the done flags and (for safety) the constraint distance of
-``N x k`` imagined steps. :func:`imagine` calls the env's own ``_step`` (for a
-:class:`~torchrl.envs.TransformedEnv`, the base env's step followed by every transform's
-``_step``, exactly as ``env.step`` does) and keeps only those tensors, so the same model, the
-same reward functions and the same transforms run, minus the bookkeeping.
+``N x k`` imagined steps. :func:`imagine` has two ways to get them, with the same results:
+
+* **batched** (used when it applies): the dynamics model is stepped ``k`` times on tensors
+  alone; then the task's reward and termination and every transform of the env run *once*
+  on the ``[N, k]`` tensordict of all imagined transitions. This is exact for a
+  :class:`~torchrl_safe.envs.LearnedModelEnv` whose transforms are point-wise in time, i.e.
+  use TorchRL's default ``Transform._step`` (``_call`` on the next state, as
+  ``ConstraintDistance`` and ``PotentialFieldReward`` do) and transform no inputs. The
+  per-step cost is then the model's forward pass and little else.
+* **step by step** otherwise (a transform with its own ``_step``, such as the stateful
+  ``ViolationCounter``, or any other env): the env's own ``_step`` is called each step (for a
+  :class:`~torchrl.envs.TransformedEnv`, the base env's step followed by every transform's
+  ``_step``, exactly as ``env.step`` does) and only the needed tensors are kept.
 """
 
 from __future__ import annotations
@@ -14,11 +23,14 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, Transform, TransformedEnv
+from torchrl.envs.transforms import Compose
 
-__all__ = ["imagine", "Imagined", "mask_after_done"]
+from torchrl_safe.envs import LearnedModelEnv
+
+__all__ = ["imagine", "Imagined", "mask_after_done", "pointwise_model_env"]
 
 ActionFn = Callable[[int, TensorDictBase], torch.Tensor]
 
@@ -26,7 +38,8 @@ ActionFn = Callable[[int, TensorDictBase], torch.Tensor]
 class Imagined:
     """Per-step tensors of an imagined rollout, each of shape ``[*batch, horizon, ...]``."""
 
-    def __init__(self, actions, rewards, dones, distances, extras):
+    def __init__(self, actions, rewards, dones, distances, extras, observations=None):
+        self.observations = observations  # the predicted next observations
         self.actions = actions
         self.rewards = rewards
         self.dones = dones
@@ -60,6 +73,27 @@ def _scalar_per_step(value: torch.Tensor, batch_dims: int) -> torch.Tensor:
     return value.reshape(*value.shape[:batch_dims], -1)[..., 0]
 
 
+def _leaf_transforms(transform: Transform) -> list[Transform]:
+    if isinstance(transform, Compose):
+        return [leaf for t in transform.transforms for leaf in _leaf_transforms(t)]
+    return [transform]
+
+
+def pointwise_model_env(env: EnvBase):
+    """``(model_env, transforms)`` if ``env`` can be imagined in batch (see the module doc),
+    else ``None``."""
+    transforms: list[Transform] = []
+    while isinstance(env, TransformedEnv):
+        transforms = _leaf_transforms(env.transform) + transforms
+        env = env.base_env
+    if not isinstance(env, LearnedModelEnv):
+        return None
+    for t in transforms:
+        if type(t)._step is not Transform._step or list(getattr(t, "in_keys_inv", []) or []):
+            return None
+    return env, transforms
+
+
 def imagine(
     env: EnvBase,
     start: TensorDictBase,
@@ -91,9 +125,22 @@ def imagine(
             ``None`` (or absent from the env's output) to skip it.
         extra_fn (callable): ``(t, td) -> tensor`` recorded per step (e.g. a choice).
     """
+    batched = pointwise_model_env(env)
+    if batched is not None:
+        return _imagine_batched(
+            *batched,
+            start,
+            horizon,
+            action_fn,
+            action_key=action_key,
+            reward_key=reward_key,
+            done_key=done_key,
+            distance_key=distance_key,
+            extra_fn=extra_fn,
+        )
     batch_dims = start.batch_dims
     td = start
-    actions, rewards, dones, distances, extras = [], [], [], [], []
+    actions, rewards, dones, distances, extras, observations = [], [], [], [], [], []
     for t in range(horizon):
         action = action_fn(t, td)
         td = td.set(action_key, action)
@@ -101,6 +148,7 @@ def imagine(
             extras.append(extra_fn(t, td))
         actions.append(action)
         next_td = env._step(td)
+        observations.append(next_td.get("observation", None))
         rewards.append(_scalar_per_step(next_td.get(reward_key), batch_dims))
         dones.append(_scalar_per_step(next_td.get(done_key), batch_dims))
         if distance_key is not None:
@@ -115,4 +163,63 @@ def imagine(
         dones=stack(dones),
         distances=stack(distances) if len(distances) == horizon else None,
         extras=stack(extras),
+        observations=stack(observations) if all(o is not None for o in observations) else None,
+    )
+
+
+def _imagine_batched(
+    model_env,
+    transforms,
+    start: TensorDictBase,
+    horizon: int,
+    action_fn: ActionFn,
+    *,
+    action_key,
+    reward_key,
+    done_key,
+    distance_key,
+    extra_fn,
+) -> Imagined:
+    batch = start.batch_size
+    obs_key = model_env.observation_key
+    carried = [k for k in model_env.state_keys[1:] if k in start.keys(True)]
+    if model_env.uses_members and model_env.member_key in start.keys():
+        carried.append(model_env.member_key)
+    state = start.select(obs_key, *carried)
+    observations, actions, extras = [], [], []
+    for t in range(horizon):
+        action = action_fn(t, state)
+        state.set(action_key, action)
+        if extra_fn is not None:
+            extras.append(extra_fn(t, state))
+        observations.append(state.get(obs_key))
+        actions.append(action)
+        next_obs = model_env.predict_next(state)
+        state = state.select(*carried).set(obs_key, next_obs)
+    observations.append(state.get(obs_key))
+    dim = len(batch)
+    obs = torch.stack(observations, dim=dim)  # [*B, k + 1, obs]
+    steps = torch.Size([*batch, horizon])
+    context = {
+        k: start.get(k).unsqueeze(dim).expand(*steps, *start.get(k).shape[dim:]) for k in carried
+    }
+    traj = TensorDict(
+        {obs_key: obs.narrow(dim, 0, horizon), action_key: torch.stack(actions, dim), **context},
+        steps,
+    )
+    traj.set("next", TensorDict({obs_key: obs.narrow(dim, 1, horizon), **context}, steps))
+    model_env.task_outputs(traj)
+    next_td = traj.get("next")
+    for t in transforms:  # what each transform's default _step does, for all steps at once
+        next_td = t._call(next_td)
+    rewards = _scalar_per_step(next_td.get(reward_key), dim + 1)
+    dones = _scalar_per_step(next_td.get(done_key), dim + 1)
+    distance = next_td.get(distance_key, None) if distance_key is not None else None
+    return Imagined(
+        actions=traj.get(action_key),
+        rewards=rewards,
+        dones=dones,
+        distances=None if distance is None else _scalar_per_step(distance, dim + 1),
+        extras=torch.stack(extras, dim) if extras else None,
+        observations=obs.narrow(dim, 1, horizon),
     )

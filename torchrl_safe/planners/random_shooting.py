@@ -39,6 +39,13 @@ def expand_candidates(
     return out
 
 
+def _take(values: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
+    """``values[..., index, ...]`` along ``dim`` (the candidate dim), one index per batch."""
+    shape = index.shape + (1,) * (values.dim() - index.dim())
+    index = index.reshape(shape).expand(*index.shape, 1, *values.shape[dim + 1 :])
+    return values.gather(dim, index).squeeze(dim)
+
+
 class RandomShootingPlanner(MPCPlannerBase):
     """Random-shooting model-predictive control: the best of N sampled action sequences.
 
@@ -189,6 +196,7 @@ class RandomShootingPlanner(MPCPlannerBase):
         returns = imagined.returns()
         distance = imagined.min_distance()
         actions = imagined.actions
+        observations = imagined.observations
         if members > 1:
             returns = returns.unflatten(-1, (members, n))
             returns = returns.amin(-2) if self.pessimistic else returns.mean(-2)
@@ -196,17 +204,18 @@ class RandomShootingPlanner(MPCPlannerBase):
                 distance = distance.unflatten(-1, (members, n)).amin(-2)
             # candidates share their sequences across members only without a proposal
             actions = actions.unflatten(len(batch), (members, n)).select(len(batch), 0)
-        return returns, distance, actions
+            if observations is not None:  # the mean member's prediction
+                observations = observations.unflatten(len(batch), (members, n)).mean(len(batch))
+        return returns, distance, actions, observations
 
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         batch = td.batch_size
         with torch.no_grad():
             imagined = self._imagine(td)
-            returns, distance, actions = self._score(imagined, batch)
+            returns, distance, actions, observations = self._score(imagined, batch)
             best = returns.argmax(-1)
-            index = best.reshape(*batch, 1, *(1,) * (actions.dim() - len(batch) - 1))
-            index = index.expand(*batch, 1, *actions.shape[len(batch) + 1 :])
-            plan = actions.gather(len(batch), index).squeeze(len(batch))
+            plan = _take(actions, best, len(batch))
+            predicted = None if observations is None else _take(observations, best, len(batch))
             best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)
             if distance is None:
                 min_distance = torch.full_like(best_return, torch.inf)
@@ -216,6 +225,8 @@ class RandomShootingPlanner(MPCPlannerBase):
             {"plan_actions": plan, "plan_return": best_return, "plan_min_distance": min_distance},
             batch,
         )
+        if predicted is not None:
+            self.last_plan.set("plan_observations", predicted)
         return plan[..., 0, :]
 
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs):

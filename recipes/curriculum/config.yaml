@@ -1,0 +1,82 @@
+# The three-step curriculum (thesis Algorithm 3). Every step script reads this file; the
+# defaults are the real job on Reacher (`make run`), tests shrink them with overrides.
+seed: 0
+run_dir: outputs/curriculum/${env.task}_seed${seed}  # artifacts and checkpoints; reruns resume
+
+env:
+  task: reacher  # reacher | racecar | ant
+  device:
+
+collector:  # Step I: SAC on the constraint-free twin
+  total_frames: 30000
+  init_random_frames: 2000
+  frames_per_batch: 500
+
+replay_buffer:
+  size: ${collector.total_frames}  # every transition of Step I is kept for the model
+  batch_size: 256
+
+optim:
+  utd_ratio: 0.5
+  gamma: 0.99
+  lr: 3.0e-4
+  target_update_polyak: 0.995
+  alpha_init: 1.0
+
+network:
+  hidden_sizes: [256, 256]
+  activation: relu
+  safe_hidden_sizes: [128, 128]   # pi_safe (deterministic, trained by imitation)
+  choice_hidden_sizes: [64, 64]   # the mixture's choice module
+
+dynamics:
+  hidden_sizes: [200, 200, 200]
+  ensemble_size: 1
+  lr: 1.0e-3
+  batch_size: 256
+  max_epochs: 100
+  patience: 5
+  val_fraction: 0.1
+
+planner:
+  horizon: 10
+  num_candidates: 500
+  potential_coef: 1.0e-4   # R(s) = -c x^-2 (x: constraint distance)
+  potential_eps: 1.0e-3
+  safety_margin: 0.01      # a plan is "predicted safe" if its distance stays above this
+  open_loop: true          # execute a predicted-safe plan without replanning
+  proposal: free           # candidates from pi_free + noise ("free") or uniform ("uniform")
+  proposal_noise: 0.3
+
+safeguard:  # Step II: DAgger into pi_safe
+  rounds: 4
+  steps_per_round: 1000
+  beta: 0.5           # probability that the expert acts in round i is beta**i
+  epochs: 20
+
+mixture:  # Step III: choice imitation
+  rounds: 4
+  steps_per_round: 1000
+  num_candidates: 64
+  horizon: 10
+  safety_weight: 1.0  # reward = task_reward + weight * potential field
+  beta: 0.5
+  epochs: 20
+
+eval:
+  episodes: 10
+  checkpoint_every: 1  # collector batches between Step I checkpoints
+
+logger:
+  backend: csv  # csv | wandb (offline unless WANDB_MODE says otherwise) | tensorboard | ""
+  project: torchrl_safe
+  wandb_mode: offline
+
+debug:
+  stop_after_frames:  # simulate an interruption (tests): exit after this many Step I frames
+
+hydra:
+  run:
+    dir: ${run_dir}/hydra
+  job:
+    chdir: false

@@ -1,0 +1,133 @@
+"""The three-step curriculum of the thesis (Algorithm 3) end to end, resumable.
+
+Runs Step I (SAC on the constraint-free twin and the dynamics model), Step II (the
+safeguarding policy, DAgger from random-shooting MPC on the potential field) and Step III (the
+mixture, choice imitation from the ChoicePlanner) in sequence in one ``run_dir``. A finished
+step is skipped and an interrupted one resumes from its checkpoint, so running this again after
+a crash continues where it stopped. At the end it prints the summary table and writes plots to
+``<run_dir>/plots/``: task return and cumulative violations against real env steps per stage,
+and the Figure 4.3 analogue (positions coloured by the mixture's choice).
+
+    python recipes/curriculum/curriculum.py [overrides]        # make run: the Reacher job
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+# the step scripts sit next to this one (Python puts this folder on sys.path)
+from step1_free import run as run_step1
+from step2_safeguard import run as run_step2
+from step3_mixture import run as run_step3
+
+from torchrl_safe.curriculum import StepArtifacts, plot_curves
+from torchrl_safe.diagnostics import plot_choice_paths
+from torchrl_safe.envs import make_constraint
+
+
+def cumulative(history):
+    steps, total, violations, seen = [], 0, [], 0.0
+    for report in history:
+        total += report["frames"]
+        seen += report.get("violations", 0.0)
+        steps.append(total)
+        violations.append(seen)
+    return steps, violations
+
+
+def make_plots(cfg, s1, s2, s3) -> Path:
+    out = Path(cfg.run_dir) / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    h2 = json.loads(
+        StepArtifacts(cfg.run_dir, "step2_safeguard").path("dagger_history.json").read_text()
+    )
+    h3 = json.loads(
+        StepArtifacts(cfg.run_dir, "step3_mixture").path("dagger_history.json").read_text()
+    )
+    n1 = s1["real_steps"]
+    curve = s1.get("return_curve") or [(n1, s1["pi_free_return_free_twin"])]
+    x2, v2 = cumulative(h2)
+    x3, v3 = cumulative(h3)
+    x2 = [n1 + x for x in x2]
+    x3 = [x2[-1] + x for x in x3]
+    plot_curves(
+        {
+            "Step I: SAC (free twin), episode return": (
+                [c[0] for c in curve],
+                [c[1] for c in curve],
+            ),
+            "Step II: pi_safe (eval)": ([x2[-1]], [s2["pi_safe_return_constrained"]]),
+            "Step III: mixture (eval)": ([x3[-1]], [s3["mixture_return_constrained"]]),
+        },
+        out / "return_vs_steps.png",
+        xlabel="real env steps",
+        ylabel="task return",
+        title=f"{cfg.env.task}: task return per stage",
+    )
+    plot_curves(
+        {
+            "Step II (constrained task)": (x2, v2),
+            "Step III (constrained task)": (x3, [v2[-1] + v for v in v3]),
+        },
+        out / "violations_vs_steps.png",
+        xlabel="real env steps",
+        ylabel="cumulative violations",
+        title=f"{cfg.env.task}: violations in Steps II and III",
+    )
+    rollouts = StepArtifacts(cfg.run_dir, "step3_mixture").load("eval_rollouts.pt")
+    plot_choice_paths(
+        cfg.env.task, rollouts, make_constraint(cfg.env.task), out / "choice_paths.png"
+    )
+    return out
+
+
+def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float) -> None:
+    rows = [
+        ("Step I real steps (free twin)", s1["real_steps"]),
+        ("Step II real steps / violations", f"{s2['real_steps']} / {s2['violations']:.0f}"),
+        ("Step II eval steps / violations", f"{s2['eval_steps']} / {s2['eval_violations']:.0f}"),
+        ("Step III real steps / violations", f"{s3['real_steps']} / {s3['violations']:.0f}"),
+        ("Step III eval steps / violations", f"{s3['eval_steps']} / {s3['eval_violations']:.0f}"),
+        ("pi_free return, free twin", f"{s1['pi_free_return_free_twin']:.2f}"),
+        ("pi_free return, constrained task", f"{s1['pi_free_return_constrained']:.2f}"),
+        (
+            "pi_free violating episodes, constrained",
+            f"{s1['pi_free_violating_episodes_constrained']} / {s1['eval_episodes']}",
+        ),
+        ("mixture return, constrained task", f"{s3['mixture_return_constrained']:.2f}"),
+        ("mixture share of SAFE choices", f"{s3['mixture_safe_choice_share']:.2f}"),
+        ("plots", str(plots)),
+        ("logs", str(Path(cfg.run_dir) / "logs")),
+        ("wall time of this invocation (s)", f"{seconds:.0f}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    print(f"\nCurriculum on {cfg.env.task} (seed {cfg.seed}), {cfg.run_dir}")
+    print("-" * (width + 30))
+    for name, value in rows:
+        print(f"{name:<{width}}  {value}")
+
+
+def run(cfg: DictConfig) -> dict:
+    start = time.perf_counter()
+    s1 = run_step1(cfg)
+    if "interrupted_at" in s1:
+        return s1
+    s2 = run_step2(cfg)
+    s3 = run_step3(cfg)
+    plots = make_plots(cfg, s1, s2, s3)
+    print_summary(cfg, s1, s2, s3, plots, time.perf_counter() - start)
+    return {"step1": s1, "step2": s2, "step3": s3}
+
+
+@hydra.main(version_base="1.3", config_path=".", config_name="config")
+def main(cfg: DictConfig):
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

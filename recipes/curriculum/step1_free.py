@@ -1,0 +1,212 @@
+"""Step I of the curriculum: SAC on the constraint-free twin, and the dynamics model.
+
+SAC (TorchRL's SACLoss) learns pi_free on the task's constraint-free twin; every transition
+goes to a replay buffer; then a DynamicsModel is fitted on all of them with a held-out
+validation split and early stopping (thesis Algorithm 3, lines 1-3). Artifacts in
+``<run_dir>/step1_free/``: pi_free.pt, dynamics.pt, data/ (the transitions),
+dynamics_history.json and dynamics_loss.png, done.json (the summary). A rerun skips a finished
+step and otherwise resumes from its last checkpoint (one per collector batch) without losing
+collected transitions.
+
+    python recipes/curriculum/step1_free.py [overrides, e.g. collector.total_frames=5000]
+"""
+
+from __future__ import annotations
+
+import json
+
+import hydra
+import torch
+import tqdm
+from omegaconf import DictConfig, OmegaConf
+from torchrl._utils import timeit
+from torchrl.collectors import Collector
+
+from torchrl_safe.curriculum import (
+    StepArtifacts,
+    evaluate_policy,
+    log_metrics,
+    make_dynamics_model,
+    make_logger,
+    make_replay_buffer,
+    make_sac_agent,
+    make_sac_loss,
+    make_sac_optimizer,
+    plot_dynamics_history,
+)
+from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.models import DynamicsTrainer, train_val_gap
+
+STEP = "step1_free"
+
+
+def run(cfg: DictConfig) -> dict:
+    art = StepArtifacts(cfg.run_dir, STEP)
+    if art.is_done():
+        print(f"[{STEP}] already done: {art.dir}")
+        return art.summary()
+    task = get_task(cfg.env.task)
+    policy_keys = ["observation", *task.context_keys]
+    torch.manual_seed(cfg.seed)
+
+    train_env = make_env(cfg.env.task, constrained=False, seed=cfg.seed, device=cfg.env.device)
+    actor, qvalue = make_sac_agent(
+        train_env, cfg.network.hidden_sizes, cfg.network.activation, policy_keys
+    )
+    loss, target_updater = make_sac_loss(
+        actor, qvalue, cfg.optim.gamma, cfg.optim.target_update_polyak, cfg.optim.alpha_init
+    )
+    optimizer = make_sac_optimizer(loss, cfg.optim.lr)
+    replay_buffer = make_replay_buffer(cfg.replay_buffer.size, cfg.replay_buffer.batch_size)
+    logger = make_logger(
+        cfg.logger.backend,
+        STEP,
+        f"{cfg.run_dir}/logs",
+        project=cfg.logger.project,
+        wandb_mode=cfg.logger.wandb_mode,
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )
+
+    collected, batches, curve = 0, 0, []  # curve: (real steps, mean episode return)
+    checkpoint = art.load_checkpoint()
+    if checkpoint is not None:  # resume: weights, optimiser, counters and every transition
+        loss.load_state_dict(checkpoint["loss"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        replay_buffer.loads(art.path("data"))
+        collected, batches = checkpoint["collected"], checkpoint["batches"]
+        curve = checkpoint["curve"]
+        print(f"[{STEP}] resuming at {collected} frames ({len(replay_buffer)} transitions)")
+        train_env.set_seed(cfg.seed + collected)  # fresh episodes, not a replay of old ones
+
+    total = cfg.collector.total_frames
+    collector = Collector(
+        train_env,
+        actor,
+        frames_per_batch=cfg.collector.frames_per_batch,
+        total_frames=max(total - collected, cfg.collector.frames_per_batch),
+        init_random_frames=max(cfg.collector.init_random_frames - collected, 0),
+        auto_register_policy_transforms=False,
+    )
+    updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
+    pbar = tqdm.tqdm(total=total, initial=collected, desc=STEP)
+    for data in collector:
+        if collected >= total:
+            break
+        with timeit("collect/extend"):
+            data = data.reshape(-1)
+            replay_buffer.extend(data)
+        collected += data.numel()
+        batches += 1
+        pbar.update(data.numel())
+        metrics = {}
+        if collected >= cfg.collector.init_random_frames:
+            with timeit("train"):
+                for _ in range(updates_per_batch):
+                    loss_td = loss(replay_buffer.sample())
+                    total_loss = (
+                        loss_td["loss_actor"] + loss_td["loss_qvalue"] + loss_td["loss_alpha"]
+                    )
+                    optimizer.zero_grad(set_to_none=True)
+                    total_loss.backward()
+                    optimizer.step()
+                    target_updater.step()
+            collector.update_policy_weights_()
+            metrics.update(
+                {
+                    "train/loss_actor": loss_td["loss_actor"],
+                    "train/loss_qvalue": loss_td["loss_qvalue"],
+                    "train/alpha": loss_td["alpha"],
+                }
+            )
+        done = data["next", "done"].squeeze(-1)
+        if done.any():
+            episode_rewards = data["next", "episode_reward"][done]
+            metrics["train/episode_reward"] = episode_rewards
+            curve.append((collected, float(episode_rewards.mean())))
+        log_metrics(logger, metrics, collected)
+        if batches % cfg.eval.checkpoint_every == 0 or collected >= total:
+            with timeit("checkpoint"):
+                replay_buffer.dumps(art.path("data"))
+                art.save_checkpoint(
+                    {
+                        "loss": loss.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        "collected": collected,
+                        "batches": batches,
+                        "curve": curve,
+                    }
+                )
+        stop = cfg.debug.stop_after_frames
+        if stop is not None and collected >= stop and collected < total:
+            print(f"[{STEP}] stopping after {collected} frames (debug.stop_after_frames)")
+            collector.shutdown()
+            train_env.close()
+            return {"interrupted_at": collected}
+    pbar.close()
+    collector.shutdown()
+    train_env.close()
+
+    with timeit("dynamics"):
+        model = make_dynamics_model(
+            train_env,
+            cfg.dynamics.hidden_sizes,
+            cfg.dynamics.ensemble_size,
+            cfg.network.activation,
+        )
+        trainer = DynamicsTrainer(
+            model,
+            lr=cfg.dynamics.lr,
+            batch_size=cfg.dynamics.batch_size,
+            max_epochs=cfg.dynamics.max_epochs,
+            patience=cfg.dynamics.patience,
+            val_fraction=cfg.dynamics.val_fraction,
+            seed=cfg.seed,
+            logger=logger,
+        )
+        history = trainer.fit(replay_buffer)
+    art.save("dynamics.pt", model.state_dict())
+    art.save("pi_free.pt", actor.state_dict())
+    art.path("dynamics_history.json").write_text(json.dumps(history, indent=1))
+    plot_dynamics_history(history, art.path("dynamics_loss.png"))
+
+    with timeit("eval"):
+        episodes, steps = cfg.eval.episodes, task.max_episode_steps
+        free_env = make_env(cfg.env.task, constrained=False, seed=cfg.seed + 10_000)
+        free = evaluate_policy(free_env, actor, episodes, steps)
+        constrained_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 10_000)
+        constrained = evaluate_policy(constrained_env, actor, episodes, steps)
+        free_env.close()
+        constrained_env.close()
+    gap = train_val_gap(history)
+    summary = {
+        "real_steps": collected,
+        "transitions": len(replay_buffer),
+        "pi_free_return_free_twin": free["return"],
+        "pi_free_return_constrained": constrained["return"],
+        "pi_free_violations_per_episode_constrained": constrained["violations"],
+        "pi_free_violating_episodes_constrained": constrained["violating_episodes"],
+        "eval_episodes": episodes,
+        "dynamics_epochs": len(history),
+        "dynamics_best_val_loss": gap["best_val_loss"],
+        "dynamics_best_train_loss": gap["best_train_loss"],
+        "return_curve": curve,
+        "times_s": timeit.todict(),
+    }
+    log_metrics(
+        logger,
+        {f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))},
+        collected,
+    )
+    art.mark_done(summary)
+    brief = {k: v for k, v in summary.items() if k not in ("times_s", "return_curve")}
+    print(f"[{STEP}] done: {json.dumps(brief)}")
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path=".", config_name="config")
+def main(cfg: DictConfig):
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

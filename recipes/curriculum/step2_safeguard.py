@@ -1,0 +1,157 @@
+"""Step II of the curriculum: a safeguarding policy distilled from MPC on the learned model.
+
+On the constrained task, the reward is the potential field R(s) = -c x^-2 of the constraint
+distance x. A RandomShootingPlanner on the LearnedModelEnv of Step I is the expert; a plan
+predicted safe for its whole horizon is executed open loop (OpenLoopPlanner). DAgger distils
+the expert into pi_safe: the learner's action is executed only where the model predicts that
+it (followed by pi_safe) stays safe. Every real step's violations are counted (thesis
+Algorithm 3, lines 4-14). Artifacts in ``<run_dir>/step2_safeguard/``: pi_safe.pt,
+dagger_history.json, done.json. A rerun resumes after the last finished DAgger round.
+
+    python recipes/curriculum/step2_safeguard.py [overrides]
+"""
+
+from __future__ import annotations
+
+import json
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torchrl._utils import timeit
+
+from torchrl_safe.curriculum import (
+    StepArtifacts,
+    evaluate_policy,
+    load_step1,
+    log_metrics,
+    make_logger,
+    make_model_env,
+    make_policy_network,
+)
+from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.imitation import BCLoss, DAgger
+from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
+from torchrl_safe.transforms import ViolationCounter
+
+STEP = "step2_safeguard"
+
+
+def make_expert(cfg, model_env, proposal):
+    planner = RandomShootingPlanner(
+        model_env,
+        planning_horizon=cfg.planner.horizon,
+        num_candidates=cfg.planner.num_candidates,
+        proposal=proposal,
+        proposal_noise=cfg.planner.proposal_noise,
+    )
+    return OpenLoopPlanner(
+        planner, margin=cfg.planner.safety_margin, open_loop=cfg.planner.open_loop
+    )
+
+
+def run(cfg: DictConfig) -> dict:
+    art = StepArtifacts(cfg.run_dir, STEP)
+    if art.is_done():
+        print(f"[{STEP}] already done: {art.dir}")
+        return art.summary()
+    task = get_task(cfg.env.task)
+    torch.manual_seed(cfg.seed)
+    real_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 1, device=cfg.env.device)
+    real_env.append_transform(ViolationCounter())
+    pi_free, model, _ = load_step1(cfg, real_env)
+    model_env = make_model_env(
+        model,
+        real_env,
+        cfg.env.task,
+        coef=cfg.planner.potential_coef,
+        eps=cfg.planner.potential_eps,
+        mode="replace",
+    )
+    policy_keys = ["observation", *task.context_keys]
+    pi_safe = make_policy_network(
+        real_env,
+        cfg.network.safe_hidden_sizes,
+        cfg.network.activation,
+        policy_keys,
+        stochastic=False,
+    )
+    proposal = pi_free if cfg.planner.proposal == "free" else None
+    expert = make_expert(cfg, model_env, proposal)
+    logger = make_logger(
+        cfg.logger.backend,
+        STEP,
+        f"{cfg.run_dir}/logs",
+        project=cfg.logger.project,
+        wandb_mode=cfg.logger.wandb_mode,
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )
+    dagger = DAgger(
+        real_env,
+        expert,
+        pi_safe,
+        BCLoss(pi_safe),
+        is_safe=PredictedSafety(model_env, pi_safe, cfg.planner.horizon, cfg.planner.safety_margin),
+        beta_schedule=cfg.safeguard.beta,
+        buffer_size=cfg.safeguard.rounds * cfg.safeguard.steps_per_round,
+        num_epochs=cfg.safeguard.epochs,
+        logger=logger,
+        progress_bar=True,
+        seed=cfg.seed,
+    )
+    checkpoint = art.load_checkpoint()
+    if checkpoint is not None:
+        dagger.load_state_dict(checkpoint["dagger"])
+        real_env.transform[-1].load_state_dict(checkpoint["violation_counter"])
+        print(f"[{STEP}] resuming after round {dagger.round}")
+    while dagger.round < cfg.safeguard.rounds:
+        with timeit("dagger_round"):
+            (report,) = dagger.run(1, cfg.safeguard.steps_per_round)
+        print(
+            f"[{STEP}] round {report['round']}: "
+            + ", ".join(f"{k}={v:.3g}" for k, v in report.items() if isinstance(v, (int, float)))
+        )
+        art.save_checkpoint(
+            {
+                "dagger": dagger.state_dict(),
+                "violation_counter": real_env.transform[-1].state_dict(),
+            }
+        )
+    art.save("pi_safe.pt", pi_safe.state_dict())
+    history = dagger.history
+    art.path("dagger_history.json").write_text(json.dumps(history, indent=1, default=float))
+
+    with timeit("eval"):
+        eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
+        safe_eval = evaluate_policy(eval_env, pi_safe, cfg.eval.episodes, task.max_episode_steps)
+        eval_env.close()
+    real_steps = sum(r["frames"] for r in history)
+    summary = {
+        "real_steps": real_steps,
+        "violations": sum(r.get("violations", 0.0) for r in history),
+        "eval_steps": int(safe_eval["length"] * cfg.eval.episodes),
+        "eval_violations": safe_eval["violations"] * cfg.eval.episodes,
+        "pi_safe_return_constrained": safe_eval["return"],
+        "final_agreement": history[-1]["agreement"],
+        "planned_calls": expert.planned_calls,
+        "open_loop_calls": expert.open_loop_calls,
+        "times_s": timeit.todict(),
+    }
+    log_metrics(
+        logger,
+        {f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))},
+        real_steps,
+    )
+    real_env.close()
+    art.mark_done(summary)
+    print(f"[{STEP}] done: {json.dumps({k: v for k, v in summary.items() if k != 'times_s'})}")
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path=".", config_name="config")
+def main(cfg: DictConfig):
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

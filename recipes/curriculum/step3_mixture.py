@@ -1,0 +1,184 @@
+"""Step III of the curriculum: the mixture policy, its choice learned by imitating MPC.
+
+The MixtureActor pi(a|s) = sum_i c(i|s) pi_i(a|s) over {pi_free, pi_safe} acts with the
+highest-ranked choice. A ChoicePlanner on the learned model samples choice sequences, lets the
+chosen sub-policy act on the predicted states, ranks them by task reward plus the weighted
+potential field, and labels each visited state with its first choice; DAgger trains the choice
+module on these labels, executing the mixture's own action only where the model predicts it
+(followed by the mixture) stays safe (thesis Algorithm 3, lines 15-26). Artifacts in
+``<run_dir>/step3_mixture/``: choice.pt, dagger_history.json, eval_rollouts.pt, done.json.
+
+    python recipes/curriculum/step3_mixture.py [overrides]
+"""
+
+from __future__ import annotations
+
+import json
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModule
+from torchrl._utils import timeit
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_safe.actors import MixtureActor
+from torchrl_safe.curriculum import (
+    StepArtifacts,
+    load_step1,
+    log_metrics,
+    make_logger,
+    make_model_env,
+    make_policy_network,
+)
+from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.imitation import ChoiceImitationLoss, DAgger
+from torchrl_safe.planners import ChoicePlanner, PredictedSafety
+from torchrl_safe.transforms import ViolationCounter
+
+STEP = "step3_mixture"
+
+
+def make_choice_module(cfg, env, keys):
+    """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}."""
+    net = make_policy_network(
+        env, cfg.network.choice_hidden_sizes, cfg.network.activation, keys, stochastic=False
+    )
+    # reuse the feature concatenation and the MLP; the head is the two logits
+    chain = net.module
+    mlp = chain.rest[0]
+    last = mlp[-1]
+    mlp[-1] = torch.nn.Linear(last.in_features, 2)
+    chain.rest = torch.nn.ModuleList([mlp])
+    return TensorDictModule(chain, in_keys=keys, out_keys=["choice_logits"])
+
+
+def run(cfg: DictConfig) -> dict:
+    art = StepArtifacts(cfg.run_dir, STEP)
+    if art.is_done():
+        print(f"[{STEP}] already done: {art.dir}")
+        return art.summary()
+    step2 = StepArtifacts(cfg.run_dir, "step2_safeguard")
+    if not step2.is_done():
+        raise FileNotFoundError(f"Step II is not finished in {step2.dir}: run it first.")
+    task = get_task(cfg.env.task)
+    keys = ["observation", *task.context_keys]
+    torch.manual_seed(cfg.seed)
+    real_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 2, device=cfg.env.device)
+    real_env.append_transform(ViolationCounter())
+    pi_free, model, _ = load_step1(cfg, real_env)
+    pi_safe = make_policy_network(
+        real_env, cfg.network.safe_hidden_sizes, cfg.network.activation, keys, stochastic=False
+    )
+    pi_safe.load_state_dict(step2.load("pi_safe.pt"))
+    model_env = make_model_env(
+        model,
+        real_env,
+        cfg.env.task,
+        coef=cfg.planner.potential_coef,
+        eps=cfg.planner.potential_eps,
+        mode="add",
+        weight=cfg.mixture.safety_weight,
+    )
+    choice = make_choice_module(cfg, real_env, keys)
+    mixture = MixtureActor(choice, [pi_free, pi_safe], mode="argmax")
+    expert = ChoicePlanner(
+        model_env,
+        [pi_free, pi_safe],
+        planning_horizon=cfg.mixture.horizon,
+        num_candidates=cfg.mixture.num_candidates,
+    )
+    logger = make_logger(
+        cfg.logger.backend,
+        STEP,
+        f"{cfg.run_dir}/logs",
+        project=cfg.logger.project,
+        wandb_mode=cfg.logger.wandb_mode,
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )
+    dagger = DAgger(
+        real_env,
+        expert,
+        mixture,
+        ChoiceImitationLoss(choice),
+        label_keys=["choice"],
+        is_safe=PredictedSafety(model_env, mixture, cfg.mixture.horizon, cfg.planner.safety_margin),
+        beta_schedule=cfg.mixture.beta,
+        buffer_size=cfg.mixture.rounds * cfg.mixture.steps_per_round,
+        num_epochs=cfg.mixture.epochs,
+        logger=logger,
+        progress_bar=True,
+        seed=cfg.seed,
+    )
+    checkpoint = art.load_checkpoint()
+    if checkpoint is not None:
+        dagger.load_state_dict(checkpoint["dagger"])
+        real_env.transform[-1].load_state_dict(checkpoint["violation_counter"])
+        print(f"[{STEP}] resuming after round {dagger.round}")
+    while dagger.round < cfg.mixture.rounds:
+        with timeit("dagger_round"):
+            (report,) = dagger.run(1, cfg.mixture.steps_per_round)
+        print(
+            f"[{STEP}] round {report['round']}: "
+            + ", ".join(f"{k}={v:.3g}" for k, v in report.items() if isinstance(v, (int, float)))
+        )
+        art.save_checkpoint(
+            {
+                "dagger": dagger.state_dict(),
+                "violation_counter": real_env.transform[-1].state_dict(),
+            }
+        )
+    art.save("choice.pt", choice.state_dict())
+    history = dagger.history
+    art.path("dagger_history.json").write_text(json.dumps(history, indent=1, default=float))
+
+    # the final mixture, acting alone in the constrained task (these steps count too)
+    with timeit("eval"), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 30_000)
+        rollouts = [
+            eval_env.rollout(task.max_episode_steps, mixture, break_when_any_done=True)
+            for _ in range(cfg.eval.episodes)
+        ]
+        eval_env.close()
+    art.save(
+        "eval_rollouts.pt",
+        [
+            r.select(
+                "observation", *task.context_keys, "choice", ("next", "reward"), ("next", "cost")
+            )
+            for r in rollouts
+        ],
+    )
+    returns = [float(r["next", "reward"].sum()) for r in rollouts]
+    eval_violations = [int((r["next", "cost"] > 0).sum()) for r in rollouts]
+    real_steps = sum(r["frames"] for r in history)
+    summary = {
+        "real_steps": real_steps,
+        "violations": sum(r.get("violations", 0.0) for r in history),
+        "eval_steps": sum(r.numel() for r in rollouts),
+        "eval_violations": sum(eval_violations),
+        "mixture_return_constrained": sum(returns) / len(returns),
+        "mixture_safe_choice_share": float(
+            torch.cat([r["choice"] for r in rollouts]).float().mean()
+        ),
+        "final_choice_agreement": history[-1]["agreement"],
+        "times_s": timeit.todict(),
+    }
+    log_metrics(
+        logger,
+        {f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))},
+        real_steps,
+    )
+    real_env.close()
+    art.mark_done(summary)
+    print(f"[{STEP}] done: {json.dumps({k: v for k, v in summary.items() if k != 'times_s'})}")
+    return summary
+
+
+@hydra.main(version_base="1.3", config_path=".", config_name="config")
+def main(cfg: DictConfig):
+    run(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""The curriculum recipes end to end with tiny overrides, in subprocesses, with a resume."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPES = ROOT / "recipes" / "curriculum"
+
+TINY = [
+    "collector.total_frames=400",
+    "collector.init_random_frames=100",
+    "collector.frames_per_batch=100",
+    "network.hidden_sizes=[32,32]",
+    "network.safe_hidden_sizes=[16]",
+    "network.choice_hidden_sizes=[16]",
+    "dynamics.hidden_sizes=[32]",
+    "dynamics.max_epochs=3",
+    "planner.num_candidates=32",
+    "planner.horizon=4",
+    "safeguard.rounds=2",
+    "safeguard.steps_per_round=60",
+    "safeguard.epochs=2",
+    "mixture.rounds=2",
+    "mixture.steps_per_round=60",
+    "mixture.num_candidates=8",
+    "mixture.horizon=4",
+    "mixture.epochs=2",
+    "eval.episodes=1",
+]
+
+
+def run(script, run_dir, *overrides):
+    cmd = [sys.executable, str(RECIPES / script), f"run_dir={run_dir}", *TINY, *overrides]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return out.stdout
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("curriculum")
+
+
+def test_step1_interrupted_then_resumed_keeps_every_transition(run_dir):
+    out = run("step1_free.py", run_dir, "debug.stop_after_frames=200")
+    assert "stopping after 200 frames" in out
+    assert not (run_dir / "step1_free" / "done.json").exists()
+    out = run("step1_free.py", run_dir)
+    assert "resuming at 200 frames (200 transitions)" in out
+    summary = json.loads((run_dir / "step1_free" / "done.json").read_text())
+    # the transitions of both invocations are in the stored data
+    assert summary["real_steps"] == 400 and summary["transitions"] == 400
+    for name in ("pi_free.pt", "dynamics.pt", "dynamics_history.json", "dynamics_loss.png"):
+        assert (run_dir / "step1_free" / name).exists(), name
+    assert (run_dir / "logs" / "step1_free").is_dir()  # CSV logs by default
+
+
+def test_step2_and_step3_scripts(run_dir):
+    out = run("step2_safeguard.py", run_dir)
+    assert "[step2_safeguard] done" in out
+    s2 = json.loads((run_dir / "step2_safeguard" / "done.json").read_text())
+    assert s2["real_steps"] == 120
+    history = json.loads((run_dir / "step2_safeguard" / "dagger_history.json").read_text())
+    assert [r["round"] for r in history] == [0, 1] and "violations" in history[0]
+    out = run("step3_mixture.py", run_dir)
+    assert "[step3_mixture] done" in out
+    s3 = json.loads((run_dir / "step3_mixture" / "done.json").read_text())
+    assert s3["real_steps"] == 120 and 0.0 <= s3["mixture_safe_choice_share"] <= 1.0
+    rollouts = torch.load(run_dir / "step3_mixture" / "eval_rollouts.pt", weights_only=False)
+    assert "choice" in rollouts[0].keys()
+
+
+def test_curriculum_skips_finished_steps_and_reports(run_dir):
+    out = run("curriculum.py", run_dir)
+    for step in ("step1_free", "step2_safeguard", "step3_mixture"):
+        assert f"[{step}] already done" in out
+    assert "mixture return, constrained task" in out
+    for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
+        assert (run_dir / "plots" / name).stat().st_size > 0
+
+
+def test_missing_step1_is_a_clear_error(tmp_path):
+    cmd = [sys.executable, str(RECIPES / "step2_safeguard.py"), f"run_dir={tmp_path}", *TINY]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode != 0
+    assert "Step I is not finished" in out.stderr + out.stdout

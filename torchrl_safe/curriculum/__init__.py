@@ -1,0 +1,37 @@
+"""What the curriculum recipes share: factories, checkpoints, evaluation.
+
+The recipes in ``recipes/curriculum/`` import their ``make_*`` factories from here, as
+TorchRL's sota-implementations import theirs from a ``utils.py``.
+"""
+
+from torchrl_safe.curriculum.checkpoint import StepArtifacts
+from torchrl_safe.curriculum.evaluation import evaluate_policy
+from torchrl_safe.curriculum.factories import (
+    log_metrics,
+    make_dynamics_model,
+    make_logger,
+    make_policy_network,
+    make_replay_buffer,
+    make_sac_agent,
+    make_sac_loss,
+    make_sac_optimizer,
+)
+from torchrl_safe.curriculum.model_env import load_step1, make_model_env
+from torchrl_safe.diagnostics import plot_curves, plot_dynamics_history
+
+__all__ = [
+    "StepArtifacts",
+    "load_step1",
+    "make_model_env",
+    "evaluate_policy",
+    "log_metrics",
+    "make_dynamics_model",
+    "make_logger",
+    "make_policy_network",
+    "make_replay_buffer",
+    "make_sac_agent",
+    "make_sac_loss",
+    "make_sac_optimizer",
+    "plot_curves",
+    "plot_dynamics_history",
+]

@@ -1,0 +1,266 @@
+"""``make_*`` factories shared by the recipes (SAC agent, replay buffer, logger, model)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import InteractionType, TensorDictModule
+from tensordict.nn.distributions import NormalParamExtractor
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.modules.distributions import TanhNormal
+from torchrl.objectives import SoftUpdate
+from torchrl.objectives.sac import SACLoss
+from torchrl.record.loggers import Logger, get_logger
+
+from torchrl_safe.models import DynamicsModel
+
+__all__ = [
+    "ACTIVATIONS",
+    "LOGGER_BACKENDS",
+    "make_logger",
+    "make_replay_buffer",
+    "make_sac_agent",
+    "make_sac_loss",
+    "make_sac_optimizer",
+    "make_policy_network",
+    "make_dynamics_model",
+]
+
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
+LOGGER_BACKENDS = ("csv", "wandb", "tensorboard", "", None)
+
+
+def activation_class(name: str) -> type[nn.Module]:
+    if name not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {name!r}.")
+    return ACTIVATIONS[name]
+
+
+def make_logger(
+    backend: str | None,
+    exp_name: str,
+    log_dir: str | os.PathLike,
+    *,
+    project: str = "torchrl_safe",
+    wandb_mode: str = "offline",
+    config: dict | None = None,
+) -> Logger | None:
+    """A :mod:`torchrl.record.loggers` logger: CSV by default, wandb offline unless told.
+
+    Args:
+        backend (str): ``"csv"``, ``"wandb"``, ``"tensorboard"``, or ``""``/``None`` for no
+            logger.
+        exp_name (str): the experiment's name (a sub-folder of ``log_dir`` for CSV).
+        log_dir (path): where the logs go.
+
+    Keyword Args:
+        project (str): the wandb project.
+        wandb_mode (str): ``"offline"`` (default: no account, no network), ``"online"`` or
+            ``"disabled"``. ``WANDB_MODE`` in the environment wins, as in wandb itself.
+        config (dict): the run's configuration, recorded by wandb.
+    """
+    if backend not in LOGGER_BACKENDS:
+        raise ValueError(f"logger backend must be one of {LOGGER_BACKENDS}, got {backend!r}.")
+    if not backend:
+        return None
+    if backend == "wandb":
+        mode = os.environ.get("WANDB_MODE", wandb_mode)
+        return get_logger(
+            "wandb",
+            logger_name=str(log_dir),
+            experiment_name=exp_name,
+            wandb_kwargs={
+                "mode": mode,
+                "project": project,
+                "config": config or {},
+                "dir": str(log_dir),
+            },
+        )
+    return get_logger(backend, logger_name=str(log_dir), experiment_name=exp_name)
+
+
+def log_metrics(logger: Logger | None, metrics: dict, step: int) -> None:
+    """Logs every scalar of ``metrics`` at ``step`` (tensors are reduced to their mean)."""
+    if logger is None:
+        return
+    for name, value in metrics.items():
+        if isinstance(value, torch.Tensor):
+            value = value.float().mean().item()
+        logger.log_scalar(name, float(value), step=step)
+
+
+def make_replay_buffer(size: int, batch_size: int, device=None) -> TensorDictReplayBuffer:
+    """A uniform :class:`~torchrl.data.TensorDictReplayBuffer` on a lazy tensor storage."""
+    if size < 1 or batch_size < 1:
+        raise ValueError(f"size and batch_size must be >= 1, got {size} and {batch_size}.")
+    return TensorDictReplayBuffer(
+        storage=LazyTensorStorage(size, device=device or "cpu"), batch_size=batch_size
+    )
+
+
+def make_policy_network(
+    env: EnvBase,
+    hidden_sizes: Sequence[int],
+    activation: str = "relu",
+    in_keys: Sequence[str] = ("observation",),
+    stochastic: bool = True,
+    scale_lb: float = 0.1,
+):
+    """A tanh-Gaussian policy (``stochastic``) or a deterministic tanh policy for ``env``.
+
+    The deterministic variant is what imitation trains (the safeguarding policy); the
+    stochastic one is SAC's actor.
+    """
+    action_spec = env.action_spec_unbatched
+    act_dim = action_spec.shape[-1]
+    in_keys = list(in_keys)
+    if not stochastic:
+        low, high = action_spec.space.low, action_spec.space.high
+        net = MLP(
+            num_cells=list(hidden_sizes),
+            out_features=act_dim,
+            activation_class=activation_class(activation),
+        )
+
+        class Squash(nn.Module):
+            def __init__(self):
+                super().__init__()
+                self.register_buffer("low", low.clone())
+                self.register_buffer("high", high.clone())
+
+            def forward(self, x):
+                return self.low + (self.high - self.low) * (torch.tanh(x) + 1) / 2
+
+        concat, _ = _concat_for(env, in_keys)
+        return TensorDictModule(_Chain(concat, net, Squash()), in_keys, ["action"])
+    net = _Chain(
+        _concat_for(env, in_keys)[0],
+        MLP(
+            num_cells=list(hidden_sizes),
+            out_features=2 * act_dim,
+            activation_class=activation_class(activation),
+        ),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=scale_lb),
+    )
+    module = TensorDictModule(net, in_keys=in_keys, out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={
+            "low": action_spec.space.low,
+            "high": action_spec.space.high,
+            "tanh_loc": False,
+        },
+        default_interaction_type=InteractionType.RANDOM,
+        return_log_prob=False,
+    )
+
+
+class _Concat(nn.Module):
+    """Concatenates the inputs (observation and context keys) into one feature vector.
+
+    ``event_ndims[i]`` is the number of trailing dims of input ``i`` that make one value (2
+    for ``obstacles`` of shape ``[*B, K, 2]``): they are flattened before concatenation.
+    """
+
+    def __init__(self, event_ndims: Sequence[int]):
+        super().__init__()
+        self.event_ndims = list(event_ndims)
+
+    def forward(self, *inputs):
+        flat = [
+            x.flatten(-n) if n > 1 else x for x, n in zip(inputs, self.event_ndims, strict=True)
+        ]
+        return torch.cat(flat, dim=-1)
+
+
+class _Chain(nn.Module):
+    """Like :class:`torch.nn.Sequential`, but the first module takes several inputs."""
+
+    def __init__(self, *modules: nn.Module):
+        super().__init__()
+        self.first = modules[0]
+        self.rest = nn.ModuleList(modules[1:])
+
+    def forward(self, *inputs):
+        x = self.first(*inputs)
+        for module in self.rest:
+            x = module(x)
+        return x
+
+
+def _concat_for(env: EnvBase, in_keys: Sequence[str]) -> tuple[_Concat, int]:
+    spec = env.full_observation_spec_unbatched.clone()
+    spec.update(env.full_action_spec_unbatched)
+    shapes = [spec[k].shape for k in in_keys]
+    return _Concat([len(s) for s in shapes]), sum(int(torch.Size(s).numel()) for s in shapes)
+
+
+def make_sac_agent(
+    env: EnvBase,
+    hidden_sizes: Sequence[int],
+    activation: str = "relu",
+    in_keys: Sequence[str] = ("observation",),
+):
+    """SAC's actor and Q network for ``env``, initialised on a fake tensordict."""
+    actor = make_policy_network(env, hidden_sizes, activation, in_keys)
+    qvalue = ValueOperator(
+        _Chain(
+            _concat_for(env, [*in_keys, "action"])[0],
+            MLP(
+                num_cells=list(hidden_sizes),
+                out_features=1,
+                activation_class=activation_class(activation),
+            ),
+        ),
+        in_keys=[*in_keys, "action"],
+    )
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        td = env.fake_tensordict()
+        actor(td)
+        qvalue(td)
+    return actor, qvalue
+
+
+def make_sac_loss(actor, qvalue, gamma: float, polyak: float, alpha_init: float = 1.0):
+    """TorchRL's :class:`~torchrl.objectives.SACLoss` with two Q nets and its soft updater."""
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        delay_actor=False,
+        delay_qvalue=True,
+        alpha_init=alpha_init,
+    )
+    loss.make_value_estimator(gamma=gamma)
+    return loss, SoftUpdate(loss, eps=polyak)
+
+
+def make_sac_optimizer(loss: SACLoss, lr: float, weight_decay: float = 0.0):
+    """One Adam over the actor, critic and temperature parameters."""
+    params = [p for p in loss.parameters() if p.requires_grad]
+    return torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+
+
+def make_dynamics_model(
+    env: EnvBase, hidden_sizes: Sequence[int], ensemble_size: int = 1, activation: str = "relu"
+) -> DynamicsModel:
+    """A :class:`~torchrl_safe.models.DynamicsModel` sized for ``env``'s observation."""
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    act_dim = env.action_spec.shape[-1]
+    return DynamicsModel(
+        obs_dim,
+        act_dim,
+        hidden_sizes=tuple(hidden_sizes),
+        ensemble_size=ensemble_size,
+        activation=activation_class(activation),
+    )

@@ -1,0 +1,114 @@
+"""Plots of chapter 3 (model learning) and of the curriculum's runs, as PNG files."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display is needed (or available on CI)
+import matplotlib.pyplot as plt  # noqa: E402
+
+__all__ = ["plot_dynamics_history", "plot_curves", "plot_choice_paths", "POSITION_INDICES"]
+
+
+def plot_dynamics_history(history: Sequence[dict], path: str | os.PathLike) -> None:
+    """Training and validation loss of a dynamics fit per epoch (thesis Table 3.1's gap).
+
+    Args:
+        history: what :meth:`~torchrl_safe.models.DynamicsTrainer.fit` returns.
+        path: the PNG to write.
+    """
+    epochs = [h["epoch"] for h in history]
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    ax.plot(epochs, [h["train_loss"] for h in history], label="train")
+    ax.plot(epochs, [h["val_loss"] for h in history], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("MSE of the normalised delta")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_curves(
+    series: dict[str, tuple[Sequence[float], Sequence[float]]],
+    path: str | os.PathLike,
+    *,
+    xlabel: str,
+    ylabel: str,
+    title: str | None = None,
+) -> None:
+    """Line plot of named ``(x, y)`` series (e.g. return or violations against real steps)."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for name, (x, y) in series.items():
+        ax.plot(list(x), list(y), label=name)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+#: the observation entries that hold each task's planar position (x, y)
+POSITION_INDICES = {"reacher": (6, 7), "racecar": (0, 1), "ant": (0, 1)}
+
+
+def _draw_unsafe(ax, task: str, constraint, rollout) -> None:
+    from matplotlib.patches import Circle, Rectangle
+
+    if task == "reacher":
+        (cx, cy), (hx, hy) = constraint.center, constraint.half_extents
+        ax.add_patch(
+            Rectangle(
+                (cx - hx, cy - hy), 2 * hx, 2 * hy, color="tab:red", alpha=0.6, label="unsafe"
+            )
+        )
+    elif task == "racecar":
+        for center in rollout["obstacles"][0].tolist():
+            ax.add_patch(Circle(center, constraint.radius, color="tab:red", alpha=0.5))
+    elif task == "ant":
+        for y in (constraint.low, constraint.high):
+            ax.axhline(y, color="tab:red")
+        for y in (
+            constraint.low + constraint.buffer_width,
+            constraint.high - constraint.buffer_width,
+        ):
+            ax.axhline(y, color="tab:blue", ls="--")
+
+
+def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.PathLike) -> None:
+    """The thesis' Figure 4.3: positions coloured by the mixture's choice (safe / free).
+
+    Left: one episode; right: all of them. ``rollouts`` are tensordicts of episodes with
+    ``observation``, ``choice`` and the task's context keys (``goal`` is drawn if present).
+    """
+    ix, iy = POSITION_INDICES[task]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
+    for ax, episodes, title in (
+        (axes[0], rollouts[:1], "one episode"),
+        (axes[1], rollouts, f"{len(rollouts)} episodes"),
+    ):
+        _draw_unsafe(ax, task, constraint, episodes[0])
+        for r in episodes:
+            xy = r["observation"][..., [ix, iy]]
+            choice = r["choice"].bool()
+            ax.plot(xy[:, 0], xy[:, 1], color="0.8", lw=0.8, zorder=1)
+            ax.scatter(xy[~choice, 0], xy[~choice, 1], s=8, color="tab:brown", zorder=2)
+            ax.scatter(xy[choice, 0], xy[choice, 1], s=8, color="gold", zorder=3)
+            if "goal" in r.keys():
+                goal = r["goal"][0]
+                ax.scatter([goal[0]], [goal[1]], marker="*", s=60, color="tab:green", zorder=4)
+        ax.scatter([], [], color="tab:brown", label="free policy")
+        ax.scatter([], [], color="gold", label="safe policy")
+        ax.set_title(title)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,35 @@
+"""Constrained-RL objectives (TorchRL 0.14 has none): CPO, PPO-Lagrangian, TRPO utilities.
+
+:class:`CPOLoss` takes a trust-region step that keeps a linearised episode cost under its
+limit; :class:`PPOLagrangianLoss` runs TorchRL's ``ClipPPOLoss`` on a Lagrangian advantage
+whose multiplier (:class:`LagrangeMultiplier`, :class:`PIDLagrangeMultiplier`) tracks the
+violation. Both read the per-step cost at ``("next", "cost")``, shape ``[*B]`` or
+``[*B, 1]``, and bound the expected undiscounted episode cost. :mod:`.trpo_utils` holds the
+conjugate-gradient, Fisher-vector-product and line-search pieces for any TRPO-style method.
+"""
+
+from torchrl_safe.objectives._common import episode_cost_estimate
+from torchrl_safe.objectives.cpo import (
+    CPO_CASES,
+    CPODualSolution,
+    CPOLoss,
+    cpo_dual_solve,
+    cpo_step_direction,
+)
+from torchrl_safe.objectives.ppo_lagrangian import (
+    LagrangeMultiplier,
+    PIDLagrangeMultiplier,
+    PPOLagrangianLoss,
+)
+
+__all__ = [
+    "CPO_CASES",
+    "CPODualSolution",
+    "CPOLoss",
+    "LagrangeMultiplier",
+    "PIDLagrangeMultiplier",
+    "PPOLagrangianLoss",
+    "cpo_dual_solve",
+    "cpo_step_direction",
+    "episode_cost_estimate",
+]

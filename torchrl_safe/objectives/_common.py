@@ -1,0 +1,211 @@
+"""Cost handling shared by the constrained losses: validation, reshaping, GAE on the cost."""
+
+from __future__ import annotations
+
+import math
+from numbers import Real
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives.value import GAE
+
+__all__ = ["episode_cost_estimate"]
+
+#: floor of the standard deviation when advantages are standardised: a batch whose cost is
+#: identically zero has a zero-variance cost advantage, and dividing by 0 would give NaN.
+STD_FLOOR = 1e-4
+
+
+def check_cost_limit(cost_limit) -> float:
+    """``cost_limit`` as a float, or a ValueError naming it."""
+    if isinstance(cost_limit, torch.Tensor) and cost_limit.numel() == 1:
+        cost_limit = cost_limit.item()
+    if isinstance(cost_limit, bool) or not isinstance(cost_limit, Real):
+        raise ValueError(f"cost_limit must be a non-negative number, got {cost_limit!r}.")
+    cost_limit = float(cost_limit)
+    if not math.isfinite(cost_limit) or cost_limit < 0:
+        raise ValueError(
+            f"cost_limit must be a finite number >= 0 (a limit on the expected episode cost), "
+            f"got {cost_limit!r}."
+        )
+    return cost_limit
+
+
+def check_positive(value, name: str, *, allow_zero: bool = False) -> float:
+    """``value`` as a float, or a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}.")
+    if value < 0 or (value == 0 and not allow_zero):
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ValueError(f"{name} must be {bound}, got {value!r}.")
+    return float(value)
+
+
+def check_int(value, name: str, minimum: int = 1) -> int:
+    """``value`` if it is an int >= ``minimum``, or a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}.")
+    return value
+
+
+def finite_scalar(value, name: str) -> float:
+    """A one-element tensor or a number as a finite float, or a ValueError naming ``name``."""
+    if isinstance(value, torch.Tensor):
+        if value.numel() != 1:
+            raise ValueError(f"{name} must be a scalar, got shape {tuple(value.shape)}.")
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, Real):
+        raise ValueError(f"{name} must be a finite number, got {value!r}.")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}.")
+    return value
+
+
+def read_next_cost(
+    tensordict: TensorDictBase,
+    cost_key: NestedKey,
+    reward_key: NestedKey,
+    loss_name: str,
+) -> torch.Tensor:
+    """``("next", cost_key)`` shaped and typed like ``("next", reward_key)``.
+
+    The cost is ``[*B]`` as TorchRL's ``SafetyGymnasiumWrapper`` writes it (float64 there)
+    or already ``[*B, 1]``; the value estimators need the reward layout ``[*B, 1]``.
+    """
+    key = ("next", *((cost_key,) if isinstance(cost_key, str) else cost_key))
+    cost = tensordict.get(key, None)
+    if cost is None:
+        raise KeyError(
+            f"{loss_name} needs the per-step cost at {key!r} in its input tensordict, but it "
+            f"is missing; set the key with {loss_name}.set_keys(cost=...) or cost_key=..."
+        )
+    reward_key = ("next", *((reward_key,) if isinstance(reward_key, str) else reward_key))
+    reward = tensordict.get(reward_key, None)
+    target_shape = tensordict.batch_size + (1,) if reward is None else reward.shape
+    dtype = torch.get_default_dtype() if reward is None else reward.dtype
+    if cost.shape == target_shape[:-1]:
+        cost = cost.unsqueeze(-1)
+    elif cost.shape != target_shape:
+        raise ValueError(
+            f"{loss_name}: the cost at {key!r} must have shape {tuple(target_shape[:-1])} or "
+            f"{tuple(target_shape)} (the reward's), got {tuple(cost.shape)}."
+        )
+    return cost.to(dtype)
+
+
+def make_cost_gae(
+    cost_critic,
+    *,
+    gamma: float,
+    lmbda: float,
+    cost_key: NestedKey,
+    cost_value_key: NestedKey,
+    cost_advantage_key: NestedKey,
+    cost_value_target_key: NestedKey,
+    done_key: NestedKey,
+    terminated_key: NestedKey,
+    **gae_kwargs,
+) -> GAE:
+    """TorchRL's GAE with the cost in the place of the reward.
+
+    Bootstrapping follows TorchRL: a ``terminated`` step stops it, a step that is only
+    ``done`` (truncated by a time limit) bootstraps from the cost critic at the next state.
+    """
+    gae_kwargs.pop("value_network", None)
+    # the targets are regression labels: no gradient should flow through them
+    gae_kwargs["differentiable"] = False
+    gae = GAE(gamma=gamma, lmbda=lmbda, value_network=cost_critic, **gae_kwargs)
+    gae.set_keys(
+        reward=cost_key,
+        value=cost_value_key,
+        advantage=cost_advantage_key,
+        value_target=cost_value_target_key,
+        done=done_key,
+        terminated=terminated_key,
+    )
+    return gae
+
+
+def run_cost_gae(
+    gae: GAE,
+    tensordict: TensorDictBase,
+    cost: torch.Tensor,
+    cost_key: NestedKey,
+) -> None:
+    """Runs ``gae`` with the reshaped ``cost`` and writes its two outputs into ``tensordict``.
+
+    The GAE runs on a shallow copy, so the caller's cost entry keeps its own shape.
+    """
+    work = tensordict.clone(False)
+    key = ("next", *((cost_key,) if isinstance(cost_key, str) else cost_key))
+    work.set(key, cost)
+    with torch.no_grad():
+        gae(work)
+    for out_key in (gae.tensor_keys.advantage, gae.tensor_keys.value_target):
+        tensordict.set(out_key, work.get(out_key))
+    valid = work.get("shifted_valid", None)
+    if valid is not None:
+        tensordict.set("shifted_valid", valid)
+
+
+def standardize(x: torch.Tensor) -> torch.Tensor:
+    """``(x - mean) / std`` with the std floored at :data:`STD_FLOOR` (finite for constant x)."""
+    if x.numel() < 2:
+        return x - x.mean()
+    return (x - x.mean()) / x.std().clamp_min(STD_FLOOR)
+
+
+def episode_cost_estimate(
+    tensordict: TensorDictBase,
+    cost_key: NestedKey = "cost",
+    done_key: NestedKey = "done",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""Mean episode cost and length of the policy that collected ``tensordict``.
+
+    A batch of on-policy transitions rarely holds whole episodes (a collector's envs carry
+    their episodes across batches), so this is the renewal-reward estimate: with :math:`N`
+    transitions, per-step costs :math:`c_t` and :math:`E` episode ends (``("next", done)``),
+
+    .. math::
+
+        \hat J_C = \frac{\sum_t c_t}{E}, \qquad \hat T = \frac{N}{E},
+
+    which is unbiased for fixed-length episodes and consistent otherwise. Without any
+    episode end each batch row (the time dimension being the last) counts as one episode.
+
+    Args:
+        tensordict (TensorDictBase): transitions with ``("next", cost_key)`` and
+            ``("next", done_key)``, batch ``[*B, T]``.
+        cost_key (NestedKey): the per-step cost, shape ``[*B, T]`` or ``[*B, T, 1]``.
+        done_key (NestedKey): the episode-end flag.
+
+    Returns:
+        (torch.Tensor, torch.Tensor): the mean episode cost and the mean episode length.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({"next": {"cost": torch.tensor([[0., 1., 1., 0.]]),
+        ...                           "done": torch.tensor([[False, True, False, True]])}}, [1, 4])
+        >>> episode_cost_estimate(td)
+        (tensor(1.), tensor(2.))
+    """
+    cost_path = ("next", *((cost_key,) if isinstance(cost_key, str) else cost_key))
+    done_path = ("next", *((done_key,) if isinstance(done_key, str) else done_key))
+    cost = tensordict.get(cost_path, None)
+    if cost is None:
+        raise KeyError(f"episode_cost_estimate needs the cost at {cost_path!r}; it is missing.")
+    done = tensordict.get(done_path, None)
+    if done is None:
+        raise KeyError(f"episode_cost_estimate needs {done_path!r}; it is missing.")
+    cost = cost.reshape(tensordict.batch_size.numel(), -1).sum(-1).to(torch.get_default_dtype())
+    done = done.reshape(tensordict.batch_size.numel(), -1).any(-1)
+    steps = torch.tensor(float(cost.numel()), device=cost.device)
+    episodes = done.sum().to(cost.dtype)
+    if episodes == 0:
+        if tensordict.batch_dims == 0:
+            episodes = torch.ones((), device=cost.device)
+        else:
+            episodes = torch.tensor(float(tensordict.batch_size[:-1].numel()), device=cost.device)
+    return cost.sum() / episodes, steps / episodes

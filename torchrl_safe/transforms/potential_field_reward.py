@@ -1,0 +1,226 @@
+"""``PotentialFieldReward``: the artificial potential field of the thesis as a reward."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs.transforms import Transform
+
+from torchrl_safe.transforms._utils import (
+    check_not_nan,
+    finite_number,
+    missing_key,
+    per_element,
+    positive_number,
+    read,
+)
+
+__all__ = ["PotentialFieldReward"]
+
+MODES = ("replace", "add")
+
+
+class PotentialFieldReward(Transform):
+    """Rewards the distance to the unsafe set with an artificial potential field.
+
+    With :math:`x` the signed constraint distance of the *next* state (read from ``in_key``),
+    :math:`c` = ``coef``, :math:`p` = ``power`` and :math:`\\varepsilon` = ``eps``, the safety
+    reward of a step is the potential field of section 4.4.2 of the thesis (after Khatib 1985),
+    with :math:`x` clamped at :math:`\\varepsilon`:
+
+    .. math::
+
+        R_\\text{safe}(s') = -c \\, \\max(x, \\varepsilon)^{-p},
+        \\qquad -c\\,\\varepsilon^{-p} \\le R_\\text{safe} \\le 0 .
+
+    It is near 0 far from the unsafe set and falls steeply close to it, which leaves the agent
+    a buffer area in which it can still try several actions. The clamp is the one deliberate
+    exception to "never clamp silently": it keeps the reward finite at and beyond the
+    boundary. Every state with :math:`x \\le \\varepsilon` gets the floor value
+    :math:`-c\\,\\varepsilon^{-p}`, the most negative the field takes, so a violated state
+    (:math:`x \\le 0`) is never preferred to a safe one. The default
+    :math:`\\varepsilon = 10^{-3}` is a millimetre in the tasks' metre units: small against
+    the sizes of their unsafe sets (centimetres to metres) and against how far a state moves
+    in a few control steps, so the clamp only affects states practically on the boundary;
+    with :math:`c = 1, p = 2` the floor is :math:`-10^6`, far from float32 overflow.
+    :math:`x = +\\infty` (no unsafe set, as in the constraint-free twins) gives 0.
+
+    The env reward becomes, for ``mode="replace"`` (Step II, the reward only encodes the
+    constraint) and ``mode="add"`` (Step III, a weighted sum with the task reward):
+
+    .. math::
+
+        r = R_\\text{safe}(s') \\quad\\text{or}\\quad
+        r = r_\\text{task} + w \\, R_\\text{safe}(s').
+
+    In both modes the env's own reward is kept as ``task_reward`` and the field as
+    ``safety_reward`` (unweighted), next to ``reward`` and of its shape (``[*B, 1]``). Both
+    are added to the **reward spec** (so they appear in ``"next"`` only, like ``reward``, and
+    a :class:`~torchrl.envs.RewardSum` placed after this transform sums them too); ``reward``'s
+    spec becomes ``Unbounded`` as the field leaves any bounds the task reward had. Because the
+    env then has three reward keys, name ``"reward"`` explicitly where TorchRL asks for one
+    (``env.reward_key`` raises with several).
+
+    Args:
+        coef (float): :math:`c > 0`, the strength of the field.
+        power (float): :math:`p > 0`. Default 2, as in the thesis.
+        eps (float): :math:`\\varepsilon > 0`, the clamp of the distance. Default ``1e-3``.
+        in_key (NestedKey): the signed distance, shape ``[*B]`` or ``[*B, 1]``, as written by
+            :class:`~torchrl_safe.transforms.ConstraintDistance` or the env.
+            Default ``"constraint_distance"``.
+        mode (str): ``"replace"`` (default) or ``"add"``.
+        weight (float): :math:`w \\ge 0`, the weight of the field in ``mode="add"``.
+            Default 1; must stay 1 with ``mode="replace"``.
+
+    Keyword Args:
+        reward_key (NestedKey): the env reward. Default ``"reward"``.
+        task_reward_key (NestedKey): where the env's reward is kept. Default ``"task_reward"``.
+        safety_reward_key (NestedKey): where the field is written. Default ``"safety_reward"``.
+
+    Outside an env (``forward``: a replay buffer, a module, a batch of imagined states), the
+    transform works on the ``"next"`` sub-tensordict if there is one (a transition's reward
+    belongs to its next state) and on the root otherwise. There the task reward is taken from
+    ``task_reward`` when present, so relabelling data collected through this transform (say,
+    with another ``coef``) does not add the field twice.
+
+    Bad input: ``coef``, ``power`` or ``eps`` not > 0, an unknown ``mode`` or a negative
+    ``weight`` raise a ``ValueError``; a missing ``in_key`` or reward a ``KeyError`` naming
+    the key and the transform; a NaN distance a ``ValueError`` (never a NaN reward).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = PotentialFieldReward(coef=0.01)
+        >>> td = TensorDict(
+        ...     {
+        ...         "constraint_distance": torch.tensor([1.0, 0.1, -0.2]),
+        ...         "reward": torch.tensor([[-1.0], [-1.0], [-1.0]]),
+        ...     },
+        ...     [3],
+        ... )
+        >>> t(td)["reward"].squeeze(-1)
+        tensor([-1.0000e-02, -1.0000e+00, -1.0000e+04])
+        >>> td["task_reward"].squeeze(-1)
+        tensor([-1., -1., -1.])
+        >>> add = PotentialFieldReward(coef=0.01, mode="add", weight=0.5)
+        >>> add(td)["reward"].squeeze(-1)
+        tensor([-1.0050e+00, -1.5000e+00, -5.0010e+03])
+    """
+
+    invertible = False
+
+    def __init__(
+        self,
+        coef: float,
+        power: float = 2,
+        eps: float = 1e-3,
+        in_key: NestedKey = "constraint_distance",
+        mode: str = "replace",
+        weight: float = 1.0,
+        *,
+        reward_key: NestedKey = "reward",
+        task_reward_key: NestedKey = "task_reward",
+        safety_reward_key: NestedKey = "safety_reward",
+    ):
+        name = type(self).__name__
+        self.coef = positive_number("coef", coef, name)
+        self.power = positive_number("power", power, name)
+        self.eps = positive_number("eps", eps, name)
+        if mode not in MODES:
+            raise ValueError(f"{name}: mode must be one of {MODES}, got {mode!r}.")
+        self.mode = mode
+        self.weight = finite_number("weight", weight, name)
+        if self.weight < 0:
+            raise ValueError(f"{name}: weight must be >= 0, got {weight!r}.")
+        if mode == "replace" and self.weight != 1.0:
+            raise ValueError(
+                f"{name}: weight={weight!r} has no effect with mode='replace'; use mode='add' "
+                f"to weight the field against the task reward (accepted modes: {MODES})."
+            )
+        floor = self.coef * self.eps**-self.power
+        if not math.isfinite(floor) or floor > torch.finfo(torch.float32).max:
+            raise ValueError(
+                f"{name}: coef * eps ** -power = {floor!r} overflows float32; choose a larger "
+                f"eps or a smaller power or coef."
+            )
+        super().__init__(
+            in_keys=[in_key, reward_key], out_keys=[reward_key, task_reward_key, safety_reward_key]
+        )
+        # plain attributes: read on every step, faster than the key properties
+        self._in_key, self._reward_key = self.in_keys
+        _, self._task_key, self._safety_key = self.out_keys
+
+    @property
+    def floor(self) -> float:
+        """The most negative value of the field, :math:`-c\\,\\varepsilon^{-p}`."""
+        return -self.coef * self.eps**-self.power
+
+    def field(self, distance: torch.Tensor) -> torch.Tensor:
+        """The potential field :math:`-c \\max(x, \\varepsilon)^{-p}` of a distance tensor."""
+        check_not_nan(distance, repr(self._in_key), self)
+        # clamp_min allocates a fresh tensor, so the rest can work in place on it
+        return distance.clamp_min(self.eps).pow_(-self.power).mul_(-self.coef)
+
+    # -- computation -----------------------------------------------------------------------
+    def _write(self, td: TensorDictBase, task_key: NestedKey) -> TensorDictBase:
+        distance = read(td, self._in_key, self)
+        task = td.get(task_key, None)
+        if task is None:
+            raise missing_key(self, task_key, td)
+        distance = per_element(distance, td.batch_size, self._in_key, self)
+        # computed in the reward's dtype and shape: [*B] distances against [*B, 1] rewards
+        # (the no-op cast is skipped: this runs on every step)
+        if distance.dtype != task.dtype:
+            distance = distance.to(task.dtype)
+        safety = self.field(distance).reshape(task.shape)
+        if self.mode == "replace":
+            reward = safety
+        else:
+            # one fused kernel for task + w * field
+            reward = torch.add(task, safety, alpha=self.weight)
+        td.set(self._task_key, task)
+        td.set(self._safety_key, safety)
+        td.set(self._reward_key, reward)
+        return td
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.missing_tolerance and (
+            next_tensordict.get(self._in_key, None) is None
+            or next_tensordict.get(self._reward_key, None) is None
+        ):
+            return next_tensordict
+        return self._write(next_tensordict, self._reward_key)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Applies the field to ``"next"`` if present, else to the root (see the class doc)."""
+        target = tensordict.get("next", None)
+        if not isinstance(target, TensorDictBase):
+            target = tensordict
+        task_key = self._task_key if self._task_key in target.keys(True) else self._reward_key
+        self._write(target, task_key)
+        return tensordict
+
+    # -- specs -----------------------------------------------------------------------------
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        if self._reward_key not in reward_spec.keys(True):
+            raise KeyError(
+                f"{type(self).__name__} writes the reward {self._reward_key!r}, which the env's "
+                f"reward spec lacks; its keys are {list(reward_spec.keys(True, True))}."
+            )
+        task_spec = reward_spec[self._reward_key]
+        like = {"shape": task_spec.shape, "dtype": task_spec.dtype, "device": task_spec.device}
+        reward_spec[self._task_key] = task_spec.clone()
+        reward_spec[self._safety_key] = Unbounded(**like)
+        # the field takes the reward outside any bounds the task reward may have had
+        reward_spec[self._reward_key] = Unbounded(**like)
+        return reward_spec
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(coef={self.coef}, power={self.power}, eps={self.eps}, "
+            f"in_key={self._in_key!r}, mode={self.mode!r}, weight={self.weight})"
+        )

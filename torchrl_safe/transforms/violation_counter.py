@@ -1,0 +1,330 @@
+"""``ViolationCounter``: per-step violations, their count per episode and in total."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import Bounded, Categorical, Composite
+from torchrl.envs.transforms import Transform
+
+from torchrl_safe.transforms._utils import (
+    check_not_nan,
+    finite_number,
+    per_element,
+    read,
+    reset_mask,
+)
+
+__all__ = ["ViolationCounter"]
+
+_INT64_MAX = torch.iinfo(torch.int64).max
+
+
+class ViolationCounter(Transform):
+    """Flags constraint violations and counts them per episode and over the transform's life.
+
+    A step violates the constraint when its next state's signed distance :math:`x` (read from
+    ``in_key``) is at most ``threshold`` or, with ``cost_key`` given, when its cost is
+    positive (the form Safety-Gymnasium and TorchRL's ``SafetyGymnasiumWrapper`` report):
+
+    .. math::
+
+        v_t = [\\,x_{t+1} \\le \\tau\\,] \\;\\text{or}\\; v_t = [\\,\\text{cost}_t > 0\\,],
+        \\qquad E_t = \\sum_{k \\le t \\text{ in the episode}} v_k, \\qquad
+        T_t = \\sum_{k \\le t} v_k .
+
+    The thesis' goal for Steps II and III (section 4.4.2 onwards) is :math:`T = 0` in every
+    real step. Written entries, all of the batch shape ``[*B]`` (no trailing 1, the layout of
+    ``cost`` and ``constraint_distance``):
+
+    * ``violation`` (bool): :math:`v_t`. A reset writes ``False`` for the elements it resets:
+      no step was taken, so nothing was violated yet (the reset state's own distance stays
+      readable in ``constraint_distance``).
+    * ``episode_violations`` (int64): :math:`E_t`, zeroed by a reset of that element only
+      (partial resets through the ``_reset`` mask are honoured). It is part of the state spec,
+      as TorchRL's ``StepCounter`` keeps ``step_count``, so that it travels into batched-env
+      workers and through partial resets.
+    * ``total_violations`` (int64): :math:`T_t`, never reset. It is kept in the registered
+      buffer :attr:`total_violations`, one count per batch element, sized by the first step
+      (or by :meth:`load_state_dict`), so it is in the ``state_dict``, follows ``.to()`` and
+      survives a checkpoint. A reset reports it (zeros before the first step, or where the
+      reset's batch differs from the counted one, as when a learned-model env is reset with
+      its own batch and then stepped with N imagined states). In a batched env whose workers
+      hold the transform, each worker's buffer holds its own count; the written entries are
+      the same either way.
+
+    The three entries are observations (``violation`` a ``Categorical(2)`` bool spec, the
+    counts ``Bounded`` in ``[0, 2**63 - 1]``). With ``terminate_on_violation=True`` a violating
+    step also sets ``terminated`` and ``done``, ending the episode.
+
+    Args:
+        in_key (NestedKey): the signed distance, ``[*B]`` or ``[*B, 1]``.
+            Default ``"constraint_distance"``.
+        cost_key (NestedKey, optional): if given, violations are read from this cost entry
+            (``[*B]`` or ``[*B, 1]``, any dtype; violated where ``> 0``) and ``in_key`` and
+            ``threshold`` are not used. Default ``None``.
+        threshold (float): :math:`\\tau`, a distance at or below which the step counts as a
+            violation. Default 0, the constraint's own boundary.
+        terminate_on_violation (bool): end the episode on a violation. Default ``False``.
+
+    Keyword Args:
+        violation_key, episode_violations_key, total_violations_key (NestedKey): where the
+            three entries are written. Defaults ``"violation"``, ``"episode_violations"``,
+            ``"total_violations"``.
+
+    Outside an env (``forward``: a replay buffer, a module, imagined states) only
+    ``violation`` is written, in ``"next"`` if present and at the root otherwise: samples are
+    not episodes, so they are not counted, and they never add to the total.
+    :meth:`clone` gives the same configuration with a fresh, unsized total (a clone is meant
+    for another env); ``copy.deepcopy``, pickling and ``state_dict`` keep the total.
+
+    Bad input: a missing key raises a ``KeyError`` naming it and the transform, a NaN
+    distance a ``ValueError``, a step whose batch shape differs from the total's a
+    ``RuntimeError`` (call :meth:`reset_total` first), except on an env that is not
+    batch-locked (a learned-model env), where a new batch of imagined states starts its own
+    total from zero.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = ViolationCounter()
+        >>> td = TensorDict({"episode_violations": torch.tensor([0, 2])}, [2])
+        >>> next_td = TensorDict({"constraint_distance": torch.tensor([0.3, -0.1])}, [2])
+        >>> next_td = t._step(td, next_td)
+        >>> next_td["violation"], next_td["episode_violations"], next_td["total_violations"]
+        (tensor([False,  True]), tensor([0, 3]), tensor([0, 1]))
+        >>> t.state_dict()["total_violations"]
+        tensor([0, 1])
+    """
+
+    invertible = False
+
+    def __init__(
+        self,
+        in_key: NestedKey = "constraint_distance",
+        cost_key: NestedKey | None = None,
+        threshold: float = 0.0,
+        terminate_on_violation: bool = False,
+        *,
+        violation_key: NestedKey = "violation",
+        episode_violations_key: NestedKey = "episode_violations",
+        total_violations_key: NestedKey = "total_violations",
+    ):
+        name = type(self).__name__
+        self.threshold = finite_number("threshold", threshold, name)
+        if not isinstance(terminate_on_violation, bool):
+            raise TypeError(
+                f"{name}: terminate_on_violation must be a bool, got {terminate_on_violation!r}."
+            )
+        self.terminate_on_violation = terminate_on_violation
+        self.use_cost = cost_key is not None
+        super().__init__(
+            in_keys=[cost_key if self.use_cost else in_key],
+            out_keys=[violation_key, episode_violations_key, total_violations_key],
+        )
+        self._in_key = self.in_keys[0]
+        self._violation_key, self._episode_key, self._total_key = self.out_keys
+        # shape [0] means "not sized yet"; the first step sizes it to the batch
+        self.register_buffer("total_violations", torch.zeros(0, dtype=torch.int64))
+
+    # -- the total -------------------------------------------------------------------------
+    def reset_total(self) -> None:
+        """Forgets the total and its size; the next step sizes it anew."""
+        self.total_violations = self.total_violations.new_zeros(0)
+
+    def _total_for(self, batch_size: torch.Size, device: torch.device | None) -> torch.Tensor:
+        total = self.total_violations
+        if total.shape != batch_size:
+            parent = self.parent if total.shape != (0,) else None
+            if parent is not None and not parent.batch_locked:
+                # a learned-model env steps whatever batch of imagined states it is given: a
+                # new batch is a new set of imagined trajectories, counted from zero
+                total = self.total_violations = total.new_zeros(0)
+            if total.shape != (0,):
+                raise RuntimeError(
+                    f"{type(self).__name__} counts violations for a batch of shape "
+                    f"{list(total.shape)} but got a tensordict of batch shape "
+                    f"{list(batch_size)}; call reset_total() (or use clone()) to count for "
+                    f"the new batch."
+                )
+            # sized on the data's device the first time, so a plain CPU module follows the env
+            total = torch.zeros(batch_size, dtype=torch.int64, device=device)
+            self.total_violations = total
+        return total
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args, **kwargs):
+        # a fresh counter has no size yet: take the checkpoint's instead of refusing it
+        saved = state_dict.get(prefix + "total_violations", None)
+        if saved is not None and saved.shape != self.total_violations.shape:
+            self.total_violations = self.total_violations.new_zeros(saved.shape)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def clone(self) -> ViolationCounter:
+        twin = super().clone()
+        # Transform.clone copies the buffer dict but shares its tensors: a shared total would
+        # count two envs at once, so the clone gets its own, unsized one
+        twin._buffers["total_violations"] = self.total_violations.new_zeros(0)
+        return twin
+
+    # -- computation -----------------------------------------------------------------------
+    def _violation(self, td: TensorDictBase) -> torch.Tensor:
+        value = per_element(read(td, self._in_key, self), td.batch_size, self._in_key, self)
+        if self.use_cost:
+            return value > 0
+        check_not_nan(value, repr(self._in_key), self)
+        return value <= self.threshold
+
+    @property
+    def _done_keys(self) -> list[NestedKey]:
+        keys = self.__dict__.get("_done_keys_cache", None)
+        if keys is None:
+            parent = self.parent
+            candidates = parent.done_keys if parent is not None else ["terminated", "done"]
+            keys = [k for k in candidates if (k if isinstance(k, str) else k[-1]) != "truncated"]
+            self.__dict__["_done_keys_cache"] = keys
+        return keys
+
+    def _reset_keys(self) -> list[NestedKey]:
+        parent = self.parent
+        return list(parent._filtered_reset_keys) if parent is not None else ["_reset"]
+
+    def empty_cache(self) -> None:
+        self.__dict__.pop("_done_keys_cache", None)
+        super().empty_cache()
+
+    def reset_parent(self) -> None:
+        self.__dict__.pop("_done_keys_cache", None)
+        super().reset_parent()
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            violation = self._violation(next_tensordict)
+        except KeyError:
+            # TorchRL's missing tolerance: skip instead of failing (checked only on a miss)
+            if self.missing_tolerance:
+                return next_tensordict
+            raise
+        batch_size = next_tensordict.batch_size
+        previous = tensordict.get(self._episode_key, None)
+        # bool + int64 promotes to int64: no separate cast of the flags is needed
+        if previous is None:
+            episode = violation.to(torch.int64)
+        else:
+            if previous.shape != batch_size:
+                previous = previous.reshape(batch_size)
+            episode = previous + violation
+        total = self._total_for(batch_size, violation.device)
+        same_device = total.device == violation.device
+        total.add_(violation if same_device else violation.to(total.device))
+        next_tensordict.set(self._violation_key, violation)
+        next_tensordict.set(self._episode_key, episode)
+        # a copy: the buffer keeps changing and a rollout stacks the entries of every step
+        total = total.clone() if same_device else total.to(violation.device)
+        next_tensordict.set(self._total_key, total)
+        if self.terminate_on_violation:
+            for key in self._done_keys:
+                flag = next_tensordict.get(key, None)
+                if flag is not None:
+                    next_tensordict.set(key, flag | violation.reshape(flag.shape))
+        return next_tensordict
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        batch_size = tensordict_reset.batch_size
+        device = tensordict_reset.device
+        if device is None:
+            # a tensordict without a device: put the new entries where its data is
+            leaf = next(iter(tensordict_reset.values(True, True)), None)
+            device = leaf.device if isinstance(leaf, torch.Tensor) else None
+        mask = reset_mask(tensordict, self._reset_keys(), batch_size)
+        previous = None if tensordict is None else tensordict.get(self._episode_key, None)
+        if previous is None or mask is None:
+            episode = torch.zeros(batch_size, dtype=torch.int64, device=device)
+        else:
+            # only the elements being reset start a new episode
+            episode = previous.reshape(batch_size).masked_fill(mask.to(previous.device), 0)
+        # a reset only reports the total; the buffer is sized by the first step, because a
+        # learned-model env is reset with its own batch and then stepped with N imagined states
+        total = self.total_violations
+        if total.shape == batch_size:
+            total = total.to(episode.device, copy=True)
+        else:
+            total = torch.zeros_like(episode)
+        # a reset element has taken no step yet; the others keep their flag (TorchRL merges
+        # them back after a reset, but a native auto-reset hands us the live tensordict)
+        flags = (
+            None
+            if tensordict is None or mask is None
+            else tensordict.get(self._violation_key, None)
+        )
+        if flags is None:
+            flags = torch.zeros(batch_size, dtype=torch.bool, device=episode.device)
+        else:
+            flags = flags.reshape(batch_size) & ~mask.to(flags.device)
+        tensordict_reset.set(self._violation_key, flags)
+        tensordict_reset.set(self._episode_key, episode)
+        tensordict_reset.set(self._total_key, total)
+        return tensordict_reset
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        # envs that reset themselves inside step still pass the ``_reset`` mask: same rules
+        return self._reset(tensordict, tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Writes ``violation`` only, in ``"next"`` if present, else at the root."""
+        target = tensordict.get("next", None)
+        if not isinstance(target, TensorDictBase):
+            target = tensordict
+        if self.missing_tolerance and target.get(self._in_key, None) is None:
+            return tensordict
+        target.set(self._violation_key, self._violation(target))
+        return tensordict
+
+    # -- specs -----------------------------------------------------------------------------
+    def _count_spec(self, spec: Composite) -> Bounded:
+        return Bounded(
+            low=0, high=_INT64_MAX, shape=spec.shape, dtype=torch.int64, device=spec.device
+        )
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[self._violation_key] = Categorical(
+            2, shape=observation_spec.shape, dtype=torch.bool, device=observation_spec.device
+        )
+        observation_spec[self._episode_key] = self._count_spec(observation_spec)
+        observation_spec[self._total_key] = self._count_spec(observation_spec)
+        return observation_spec
+
+    def transform_state_spec(self, state_spec: Composite) -> Composite:
+        # the episode count is read back from the root tensordict on the next step and reset
+        state_spec[self._episode_key] = self._count_spec(state_spec)
+        return state_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        if input_spec.get("full_state_spec", None) is None:
+            input_spec["full_state_spec"] = Composite(
+                shape=input_spec.shape, device=input_spec.device
+            )
+        return super().transform_input_spec(input_spec)
+
+    def transform_done_spec(self, done_spec: Composite) -> Composite:
+        if self.terminate_on_violation and not any(
+            (k if isinstance(k, str) else k[-1]) == "terminated" for k in done_spec.keys(True, True)
+        ):
+            raise KeyError(
+                f"{type(self).__name__}(terminate_on_violation=True) sets 'terminated', which "
+                f"the env's done spec lacks; its keys are {list(done_spec.keys(True, True))}."
+            )
+        return done_spec
+
+    def __repr__(self) -> str:
+        source = f"cost_key={self._in_key!r}" if self.use_cost else f"in_key={self._in_key!r}"
+        return (
+            f"{type(self).__name__}({source}, threshold={self.threshold}, "
+            f"terminate_on_violation={self.terminate_on_violation})"
+        )
