@@ -79,11 +79,11 @@ def main(argv=None):
                 x = torch.randn(n, model.input_dim)
 
                 @torch.no_grad()
-                def bare(x=x, k=k):
+                def bare(x=x, k=k, model=model):
                     for _ in range(k):
                         model.ensemble_forward(x)
 
-                def plan(planner):
+                def plan(planner, state=state):
                     with torch.no_grad():
                         planner(state.clone())
 

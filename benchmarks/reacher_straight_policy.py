@@ -29,7 +29,8 @@ def main(argv=None):
         reached += np.linalg.norm(obs["observation"][6:8] - obs["goal"]) < 0.02
     n = args.episodes
     print(
-        f"episodes {n}: violated {violated} ({violated / n:.0%}), reached {reached} ({reached / n:.0%})"
+        f"episodes {n}: violated {violated} ({violated / n:.0%}), "
+        f"reached {reached} ({reached / n:.0%})"
     )
 
 
