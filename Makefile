@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: install lint test docs run benchmarks clean
+.PHONY: install lint test docs run demo benchmarks clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -26,7 +26,11 @@ test: lint
 docs: install
 	$(VENV)/bin/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 
+# the main job: the three-step curriculum on Reacher with its defaults (resumes if interrupted)
 run: install
+	WANDB_MODE=$${WANDB_MODE:-offline} $(PY) recipes/curriculum/curriculum.py
+
+demo: install
 	$(PY) recipes/demo_tasks.py
 
 benchmarks: install

@@ -2,7 +2,7 @@
 
 For each task a scripted policy that heads for the unsafe region and one that stays out of
 it run for a few episodes through ``make_env``; the violations counted in the TorchRL
-tensordicts are printed. This is what ``make run`` shows until the curriculum recipe exists.
+tensordicts are printed (``make demo``).
 
 Run: ``python recipes/demo_tasks.py [--episodes N]``
 """
@@ -76,10 +76,6 @@ def main(argv=None):
                 f"{name:<9}{text:<30}{violations:>16}{f'{violated}/{args.episodes}':>19}"
                 f"{steps:>8}{seconds:>9.1f}"
             )
-    print(
-        "\nThe three-step curriculum (recipes/curriculum/) is not built yet: this demonstration "
-        "only shows the tasks and their violation counting."
-    )
 
 
 if __name__ == "__main__":

@@ -35,3 +35,30 @@ __all__ = [
     "plot_curves",
     "plot_dynamics_history",
 ]
+
+# the on-policy constrained baselines (recipes/cpo, recipes/ppo_lagrangian)
+from torchrl_safe.curriculum.onpolicy import (  # noqa: E402
+    STEPS_TO_LIMIT_DEFINITION,
+    OnPolicyTracker,
+    load_onpolicy_checkpoint,
+    make_onpolicy_agent,
+    make_onpolicy_env,
+    save_onpolicy_checkpoint,
+    scalar_info,
+    steps_to_limit,
+    total_violations,
+    write_json_atomic,
+)
+
+__all__ += [
+    "STEPS_TO_LIMIT_DEFINITION",
+    "OnPolicyTracker",
+    "load_onpolicy_checkpoint",
+    "make_onpolicy_agent",
+    "make_onpolicy_env",
+    "save_onpolicy_checkpoint",
+    "scalar_info",
+    "steps_to_limit",
+    "total_violations",
+    "write_json_atomic",
+]
