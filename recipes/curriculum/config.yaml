@@ -43,10 +43,12 @@ planner:
   num_candidates: 500
   potential_coef: 1.0e-4   # R(s) = -c x^-2 (x: constraint distance)
   potential_eps: 1.0e-3
-  safety_margin: 0.01      # a plan is "predicted safe" if its distance stays above this
+  safety_margin: 0.02      # a plan is "predicted safe" if its distance stays above this
   open_loop: true          # execute a predicted-safe plan without replanning
+  open_loop_tolerance: 0.5 # ... while observed states stay this close (in model delta stds)
   proposal: free           # candidates from pi_free + noise ("free") or uniform ("uniform")
   proposal_noise: 0.3
+  proposal_fraction: 0.5   # the rest of the candidates are uniform action sequences
 
 safeguard:  # Step II: DAgger into pi_safe
   rounds: 4

@@ -24,10 +24,11 @@ from omegaconf import DictConfig
 from step1_free import run as run_step1
 from step2_safeguard import run as run_step2
 from step3_mixture import run as run_step3
+from torchrl.envs.utils import RandomPolicy
 
-from torchrl_safe.curriculum import StepArtifacts, plot_curves
+from torchrl_safe.curriculum import StepArtifacts, evaluate_policy, plot_curves
 from torchrl_safe.diagnostics import plot_choice_paths
-from torchrl_safe.envs import make_constraint
+from torchrl_safe.envs import get_task, make_constraint, make_env
 
 
 def cumulative(history):
@@ -86,7 +87,26 @@ def make_plots(cfg, s1, s2, s3) -> Path:
     return out
 
 
-def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float) -> None:
+def random_baseline(cfg) -> float:
+    """Mean return of uniformly random actions in the free twin (the normalisation's zero)."""
+    env = make_env(cfg.env.task, constrained=False, seed=cfg.seed + 40_000)
+    result = evaluate_policy(
+        env,
+        RandomPolicy(env.action_spec),
+        cfg.eval.episodes,
+        get_task(cfg.env.task).max_episode_steps,
+    )
+    env.close()
+    return result["return"]
+
+
+def normalised(value: float, random: float, free: float) -> float:
+    """``value`` on the scale where the random policy is 0 and pi_free (free twin) is 1."""
+    return (value - random) / (free - random)
+
+
+def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float, random: float) -> None:
+    score = normalised(s3["mixture_return_constrained"], random, s1["pi_free_return_free_twin"])
     rows = [
         ("Step I real steps (free twin)", s1["real_steps"]),
         ("Step II real steps / violations", f"{s2['real_steps']} / {s2['violations']:.0f}"),
@@ -101,6 +121,8 @@ def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float) -> None:
         ),
         ("mixture return, constrained task", f"{s3['mixture_return_constrained']:.2f}"),
         ("mixture share of SAFE choices", f"{s3['mixture_safe_choice_share']:.2f}"),
+        ("random policy return, free twin", f"{random:.2f}"),
+        ("mixture return normalised (random 0, pi_free 1)", f"{score:.2f}"),
         ("plots", str(plots)),
         ("logs", str(Path(cfg.run_dir) / "logs")),
         ("wall time of this invocation (s)", f"{seconds:.0f}"),
@@ -120,8 +142,21 @@ def run(cfg: DictConfig) -> dict:
     s2 = run_step2(cfg)
     s3 = run_step3(cfg)
     plots = make_plots(cfg, s1, s2, s3)
-    print_summary(cfg, s1, s2, s3, plots, time.perf_counter() - start)
-    return {"step1": s1, "step2": s2, "step3": s3}
+    random = random_baseline(cfg)
+    print_summary(cfg, s1, s2, s3, plots, time.perf_counter() - start, random)
+    result = {
+        "step1": s1,
+        "step2": s2,
+        "step3": s3,
+        "random_return_free_twin": random,
+        "mixture_normalised_return": normalised(
+            s3["mixture_return_constrained"], random, s1["pi_free_return_free_twin"]
+        ),
+        "violations_steps_2_3": s2["violations"] + s3["violations"],
+        "real_steps_steps_2_3": s2["real_steps"] + s3["real_steps"],
+    }
+    (Path(cfg.run_dir) / "summary.json").write_text(json.dumps(result, indent=1, default=float))
+    return result
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

@@ -44,9 +44,13 @@ def make_expert(cfg, model_env, proposal):
         num_candidates=cfg.planner.num_candidates,
         proposal=proposal,
         proposal_noise=cfg.planner.proposal_noise,
+        proposal_fraction=cfg.planner.proposal_fraction,
     )
     return OpenLoopPlanner(
-        planner, margin=cfg.planner.safety_margin, open_loop=cfg.planner.open_loop
+        planner,
+        margin=cfg.planner.safety_margin,
+        tolerance=cfg.planner.open_loop_tolerance,
+        open_loop=cfg.planner.open_loop,
     )
 
 

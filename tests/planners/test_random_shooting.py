@@ -208,3 +208,24 @@ def test_batched_and_step_by_step_imagination_agree():
     torch.testing.assert_close(fast.rewards, slow.rewards)
     torch.testing.assert_close(fast.distances, slow.distances)
     assert torch.equal(fast.dones, slow.dones)
+
+
+def test_proposal_fraction_mixes_uniform_candidates():
+    from tensordict.nn import TensorDictModule
+
+    real, env = reacher_model_env()
+    zero = TensorDictModule(
+        lambda obs: torch.zeros(*obs.shape[:-1], 2), ["observation"], ["action"]
+    )
+    planner = RandomShootingPlanner(
+        env,
+        planning_horizon=3,
+        num_candidates=20,
+        proposal=zero,
+        proposal_noise=0.0,
+        proposal_fraction=0.5,
+    )
+    imagined = planner._imagine(real.reset())
+    assert (imagined.actions[:10] == 0).all() and (imagined.actions[10:] != 0).any()
+    with pytest.raises(ValueError, match="proposal_fraction must lie in"):
+        RandomShootingPlanner(env, 3, 4, proposal=zero, proposal_fraction=0.0)

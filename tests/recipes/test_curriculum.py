@@ -80,6 +80,8 @@ def test_curriculum_skips_finished_steps_and_reports(run_dir):
     for step in ("step1_free", "step2_safeguard", "step3_mixture"):
         assert f"[{step}] already done" in out
     assert "mixture return, constrained task" in out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["real_steps_steps_2_3"] == 240
     for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
         assert (run_dir / "plots" / name).stat().st_size > 0
 

@@ -88,6 +88,8 @@ class RandomShootingPlanner(MPCPlannerBase):
             noise) form the candidate sequences instead of uniform samples.
         proposal_noise (float): standard deviation of the Gaussian noise added to the
             proposal's actions, in action units. Default 0.3.
+        proposal_fraction (float): the share of the candidates drawn from the proposal; the
+            others are uniform sequences. Default 1.
         ensemble_members (int): members to roll every candidate through. Default 1.
         pessimistic (bool): rank by the worst member (see above). Default ``False``.
         action_key, reward_key, done_key (NestedKey): the env's keys.
@@ -124,6 +126,7 @@ class RandomShootingPlanner(MPCPlannerBase):
         *,
         proposal: TensorDictModuleBase | None = None,
         proposal_noise: float = 0.3,
+        proposal_fraction: float = 1.0,
         ensemble_members: int = 1,
         pessimistic: bool = False,
         action_key: NestedKey = "action",
@@ -140,6 +143,9 @@ class RandomShootingPlanner(MPCPlannerBase):
             raise ValueError(f"proposal_noise must be >= 0, got {proposal_noise!r}.")
         self.proposal = proposal
         self.proposal_noise = float(proposal_noise)
+        if not 0.0 < proposal_fraction <= 1.0:
+            raise ValueError(f"proposal_fraction must lie in (0, 1], got {proposal_fraction!r}.")
+        self.proposal_fraction = float(proposal_fraction)
         self.pessimistic = bool(pessimistic)
         self.action_key = action_key
         self.reward_key = reward_key
@@ -175,9 +181,19 @@ class RandomShootingPlanner(MPCPlannerBase):
             def action_fn(t, _):
                 return sequences[..., t, :]
         else:
+            # the first candidates follow the proposal, the others are uniform sequences, so
+            # that the search is not confined to the neighbourhood of one policy
+            n_uniform = n - max(1, round(self.proposal_fraction * n))
+            uniform = self._sample_actions(batch)[..., :n_uniform, :, :] if n_uniform else None
 
             def action_fn(t, state):
-                return self._proposal_action(state)
+                action = self._proposal_action(state)
+                if uniform is None:
+                    return action
+                # candidates are laid out member-major: [*B, E * N, A] -> [*B, E, N, A]
+                action = action.unflatten(len(batch), (members, n)).clone()
+                action[..., n - n_uniform :, :] = uniform[..., t, :].unsqueeze(len(batch))
+                return action.flatten(len(batch), len(batch) + 1)
 
         return imagine(
             self.env,

@@ -1,0 +1,201 @@
+"""CPO and PPO-Lagrangian recipes end to end (tiny, with a resume), and the comparison plots."""
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+from torchrl_safe.curriculum import OnPolicyTracker, steps_to_limit
+from torchrl_safe.objectives import CPO_CASES
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPES = ROOT / "recipes"
+
+TINY = [
+    "collector.total_frames=400",
+    "collector.frames_per_batch=200",  # 2 envs x 100 steps: two whole Reacher episodes each
+    "env.num_envs=2",
+    "network.hidden_sizes=[16]",
+    "eval.episodes=1",
+    "eval.every_batches=1",
+]
+CPO_TINY = [*TINY, "optim.critic_epochs=1", "optim.cg_iters=3"]
+PPO_TINY = [*TINY, "optim.ppo_epochs=1", "optim.mini_batch_size=100"]
+
+
+def run(script, *args):
+    cmd = [sys.executable, str(RECIPES / script), *args]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return out.stdout
+
+
+@pytest.mark.parametrize(
+    "script, overrides, step",
+    [
+        ("cpo/cpo.py", CPO_TINY, "cpo"),
+        ("ppo_lagrangian/ppo_lagrangian.py", PPO_TINY, "ppo_lagrangian"),
+    ],
+)
+def test_recipe_interrupted_then_resumed(tmp_path, script, overrides, step):
+    args = [f"run_dir={tmp_path}", *overrides]
+    out = run(script, *args, "debug.stop_after_frames=200")
+    assert "stopping after 200 frames" in out
+    assert not (tmp_path / "summary.json").exists()
+    assert (tmp_path / step / "checkpoint.pt").exists()
+    first = json.loads((tmp_path / "curve.json").read_text())  # written at every checkpoint
+    assert [p["steps"] for p in first] == [200]
+
+    out = run(script, *args)
+    assert "resuming at 200 frames (1 batches)" in out
+    curve = json.loads((tmp_path / "curve.json").read_text())
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert curve[0] == first[0]  # the interrupted invocation's batch is kept as it was
+    assert [p["steps"] for p in curve] == [200, 400]
+    for point in curve:
+        assert {"steps", "return", "episode_cost", "cumulative_violations"} <= point.keys()
+        assert point["episodes"] == 4  # 2 envs x 2 episodes of 50 steps per batch
+    assert curve[1]["cumulative_violations"] >= curve[0]["cumulative_violations"]
+    assert summary["real_steps"] == 400 and summary["batches"] == 2
+    assert summary["cumulative_violations"] == curve[-1]["cumulative_violations"]
+    # the ViolationCounter's total was restored from the checkpoint: it saw every step too
+    assert summary["violation_counter_total"] == summary["cumulative_violations"]
+    assert summary["final_return"] == curve[-1]["return"]
+    assert summary["steps_to_limit"] == steps_to_limit(
+        curve, summary["cost_limit"], summary["stay_batches"]
+    )
+    assert len(summary["eval_curve"]) == 2 and summary["final_eval_return"] is not None
+    assert not (tmp_path / step / "checkpoint.pt").exists()  # superseded by the artifacts
+    assert (tmp_path / step / "done.json").exists() and (tmp_path / step / "policy.pt").exists()
+    assert (tmp_path / "logs" / step / "scalars" / "train").is_dir()  # CSV logs by default
+    if step == "cpo":
+        assert all(p["case"] in CPO_CASES and p["kl"] >= 0 for p in curve)
+    else:
+        assert all(p["lagrange_multiplier"] >= 0 for p in curve)
+        assert summary["final_lagrange_multiplier"] == pytest.approx(
+            curve[-1]["lagrange_multiplier"]
+        )
+
+
+def test_steps_to_limit_needs_n_batches_in_a_row_at_or_under_the_limit():
+    curve = [{"steps": s, "episode_cost": c} for s, c in [(10, 2), (20, 1), (30, 1), (40, 0)]]
+    assert steps_to_limit(curve, cost_limit=1.0, stay_batches=3) == 20  # <= counts as under
+    assert steps_to_limit(curve, cost_limit=0.5, stay_batches=1) == 40
+    assert steps_to_limit(curve, cost_limit=0.5, stay_batches=2) is None  # not long enough
+    with pytest.raises(ValueError, match="stay_batches"):
+        steps_to_limit(curve, 1.0, 0)
+
+
+def test_tracker_carries_episode_costs_across_batches():
+    tracker = OnPolicyTracker(cost_limit=1.0, stay_batches=1)
+
+    def batch(cost, done):
+        done = torch.tensor([done]).unsqueeze(-1)
+        reward = torch.full_like(done, -1.0, dtype=torch.float32)
+        nxt = {"cost": torch.tensor([cost]), "done": done, "episode_reward": reward}
+        return TensorDict({"next": nxt}, [1, len(cost)])
+
+    first = tracker.record(batch([1.0, 1.0, 0.0], [False, True, False]))
+    assert first["episode_cost"] == 2.0 and first["episodes"] == 1
+    # the open episode's cost (0 so far) continues: 0 + 1 + 1 at its end
+    second = tracker.record(batch([1.0, 1.0, 0.0], [False, True, False]))
+    assert second["episode_cost"] == 2.0 and second["cumulative_violations"] == 4.0
+    # no episode ends: the renewal estimate (the batch's rows count as one episode each)
+    third = tracker.record(batch([1.0, 0.0, 0.0], [False, False, False]))
+    assert third["return"] is None and third["episode_cost"] == 1.0
+    state = tracker.state_dict()
+    other = OnPolicyTracker(1.0, 1)
+    other.load_state_dict(state)
+    assert other.curve == tracker.curve and other.cumulative_violations == 5.0
+
+
+def fake_curriculum(run_dir: Path, shift: float) -> None:
+    files = {
+        "step1_free/done.json": {
+            "real_steps": 300,
+            "return_curve": [[100, -30.0 + shift], [200, -20.0 + shift], [300, -12.0 + shift]],
+        },
+        "step2_safeguard/done.json": {"real_steps": 120, "pi_safe_return_constrained": -25.0},
+        "step2_safeguard/dagger_history.json": [
+            {"round": 0, "frames": 60, "violations": 1.0},
+            {"round": 1, "frames": 60, "violations": 0.0},
+        ],
+        "step3_mixture/done.json": {"real_steps": 120, "mixture_return_constrained": -10.0},
+        "step3_mixture/dagger_history.json": [
+            {"round": 0, "frames": 60, "violations": 0.0},
+            {"round": 1, "frames": 60, "violations": 0.0},
+        ],
+    }
+    for name, content in files.items():
+        (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
+        (run_dir / name).write_text(json.dumps(content))
+
+
+def test_compare_draws_both_figures_and_runs_a_missing_baseline(tmp_path):
+    for seed in (0, 1):
+        fake_curriculum(tmp_path / f"cur_{seed}", shift=seed)
+    # seed 0's CPO run is a fake; seed 1's is missing, so compare runs cpo.py for it
+    cpo0 = tmp_path / "cpo_0"
+    cpo0.mkdir()
+    curve = [
+        {
+            "steps": 200 * (i + 1),
+            "return": -40.0 + 5 * i,
+            "episode_cost": c,
+            "cumulative_violations": v,
+        }
+        for i, (c, v) in enumerate([(3.0, 12.0), (1.0, 16.0), (0.2, 17.0)])
+    ]
+    (cpo0 / "curve.json").write_text(json.dumps(curve))
+    summary = {"real_steps": 600, "steps_to_limit": None, "final_eval_return": -30.0}
+    (cpo0 / "summary.json").write_text(json.dumps(summary))
+    out_dir = tmp_path / "compare"
+    cpo_overrides = "[" + ",".join(f'"{o}"' for o in CPO_TINY) + "]"  # quoted: they hold "="
+    out = run(
+        "compare/compare.py",
+        "seeds=[0,1]",
+        f"out_dir={out_dir}",
+        f"curriculum.run_dir='{tmp_path}/cur_{{seed}}'",
+        f"baselines.cpo.run_dir='{tmp_path}/cpo_{{seed}}'",
+        f"baselines.cpo.overrides={cpo_overrides}",
+    )
+    assert "running CPO (seed 1)" in out and "running curriculum" not in out
+    assert (tmp_path / "cpo_1" / "summary.json").exists()
+    for name in ("fig4_6_return_violations.png", "fig4_8_sample_complexity.png"):
+        assert (out_dir / name).stat().st_size > 10_000, name
+    rows = json.loads((out_dir / "comparison.json").read_text())
+    assert [(r["method"], r["seed"]) for r in rows] == [
+        ("curriculum", 0),
+        ("CPO", 0),
+        ("curriculum", 1),
+        ("CPO", 1),
+    ]
+    assert rows[0]["real_steps"] == 540 and rows[0]["cumulative_violations"] == 1.0
+    assert rows[0]["stage_steps"] == {
+        "Step I (free)": 300,
+        "Step II (safeguard)": 120,
+        "Step III (mixture)": 120,
+    }
+    assert rows[1]["cumulative_violations"] == 17.0 and rows[3]["real_steps"] == 400
+
+
+def test_compare_without_run_missing_names_the_missing_run(tmp_path):
+    spec = importlib.util.spec_from_file_location("compare", RECIPES / "compare" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    cfg = OmegaConf.load(RECIPES / "compare" / "config.yaml")
+    cfg.run_missing = False
+    cfg.out_dir = str(tmp_path / "out")
+    cfg.curriculum.run_dir = str(tmp_path / "nothing_{seed}")
+    with pytest.raises(FileNotFoundError, match="curriculum: no finished run"):
+        compare.run(cfg)
+    cfg.seeds = [0, 1]
+    cfg.curriculum.run_dir = str(tmp_path / "nothing")
+    with pytest.raises(ValueError, match="must contain"):
+        compare.run(cfg)
