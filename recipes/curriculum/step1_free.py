@@ -18,7 +18,7 @@ import json
 import hydra
 import torch
 import tqdm
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl._utils import timeit
 from torchrl.collectors import Collector
 
@@ -27,11 +27,11 @@ from torchrl_safe.curriculum import (
     evaluate_policy,
     log_metrics,
     make_dynamics_model,
-    make_logger,
     make_replay_buffer,
     make_sac_agent,
     make_sac_loss,
     make_sac_optimizer,
+    make_step_logger,
     plot_dynamics_history,
 )
 from torchrl_safe.envs import get_task, make_env
@@ -58,14 +58,7 @@ def run(cfg: DictConfig) -> dict:
     )
     optimizer = make_sac_optimizer(loss, cfg.optim.lr)
     replay_buffer = make_replay_buffer(cfg.replay_buffer.size, cfg.replay_buffer.batch_size)
-    logger = make_logger(
-        cfg.logger.backend,
-        STEP,
-        f"{cfg.run_dir}/logs",
-        project=cfg.logger.project,
-        wandb_mode=cfg.logger.wandb_mode,
-        config=OmegaConf.to_container(cfg, resolve=True),
-    )
+    logger = make_step_logger(cfg, STEP)
 
     collected, batches, curve = 0, 0, []  # curve: (real steps, mean episode return)
     checkpoint = art.load_checkpoint()

@@ -17,7 +17,7 @@ import json
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl._utils import timeit
 
 from torchrl_safe.curriculum import (
@@ -25,9 +25,10 @@ from torchrl_safe.curriculum import (
     evaluate_policy,
     load_step1,
     log_metrics,
-    make_logger,
     make_model_env,
     make_policy_network,
+    make_step_logger,
+    run_dagger_rounds,
 )
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.imitation import BCLoss, DAgger
@@ -82,14 +83,7 @@ def run(cfg: DictConfig) -> dict:
     )
     proposal = pi_free if cfg.planner.proposal == "free" else None
     expert = make_expert(cfg, model_env, proposal)
-    logger = make_logger(
-        cfg.logger.backend,
-        STEP,
-        f"{cfg.run_dir}/logs",
-        project=cfg.logger.project,
-        wandb_mode=cfg.logger.wandb_mode,
-        config=OmegaConf.to_container(cfg, resolve=True),
-    )
+    logger = make_step_logger(cfg, STEP)
     dagger = DAgger(
         real_env,
         expert,
@@ -103,27 +97,10 @@ def run(cfg: DictConfig) -> dict:
         progress_bar=True,
         seed=cfg.seed,
     )
-    checkpoint = art.load_checkpoint()
-    if checkpoint is not None:
-        dagger.load_state_dict(checkpoint["dagger"])
-        real_env.transform[-1].load_state_dict(checkpoint["violation_counter"])
-        print(f"[{STEP}] resuming after round {dagger.round}")
-    while dagger.round < cfg.safeguard.rounds:
-        with timeit("dagger_round"):
-            (report,) = dagger.run(1, cfg.safeguard.steps_per_round)
-        print(
-            f"[{STEP}] round {report['round']}: "
-            + ", ".join(f"{k}={v:.3g}" for k, v in report.items() if isinstance(v, (int, float)))
-        )
-        art.save_checkpoint(
-            {
-                "dagger": dagger.state_dict(),
-                "violation_counter": real_env.transform[-1].state_dict(),
-            }
-        )
+    history = run_dagger_rounds(
+        dagger, art, cfg.safeguard.rounds, cfg.safeguard.steps_per_round, real_env.transform[-1]
+    )
     art.save("pi_safe.pt", pi_safe.state_dict())
-    history = dagger.history
-    art.path("dagger_history.json").write_text(json.dumps(history, indent=1, default=float))
 
     with timeit("eval"):
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
