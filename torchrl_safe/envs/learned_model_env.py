@@ -194,13 +194,16 @@ class LearnedModelEnv(ModelBasedEnvBase):
     def predict_next(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The model's next observation for the states and actions of ``tensordict``."""
         member = tensordict.get(self.member_key, None) if self.uses_members else None
-        mode = "index" if member is not None else ("mean" if self.ensemble_size > 1 else None)
-        next_obs, _ = self.world_model.predict(
-            tensordict.get(self.observation_key),
-            tensordict.get(self.action_key),
-            member=member,
-            member_mode=mode,
+        return self.predict_tensors(
+            tensordict.get(self.observation_key), tensordict.get(self.action_key), member
         )
+
+    def predict_tensors(
+        self, observation: torch.Tensor, action: torch.Tensor, member: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """:meth:`predict_next` on tensors (``member``: the ensemble member per element)."""
+        mode = "index" if member is not None else ("mean" if self.ensemble_size > 1 else None)
+        next_obs, _ = self.world_model.predict(observation, action, member=member, member_mode=mode)
         return next_obs
 
     def task_outputs(self, transition: TensorDictBase) -> TensorDictBase:

@@ -32,7 +32,7 @@ from torchrl_safe.envs import LearnedModelEnv
 
 __all__ = ["imagine", "Imagined", "mask_after_done", "pointwise_model_env"]
 
-ActionFn = Callable[[int, TensorDictBase], torch.Tensor]
+ActionFn = Callable[[int, TensorDictBase], torch.Tensor] | torch.Tensor
 
 
 class Imagined:
@@ -108,8 +108,9 @@ def imagine(
 ) -> Imagined:
     """Rolls ``start`` (a batch of states) ``horizon`` steps through ``env``.
 
-    ``action_fn(t, td)`` gives the action of step ``t`` from the current state tensordict
-    (precomputed sequences index their own tensor; a policy reads ``td``). All trajectories run
+    ``action_fn(t, td)`` gives the action of step ``t`` from the current state tensordict (a
+    policy reads ``td``); precomputed sequences are given as a tensor ``[*B, k, *A]`` instead,
+    which lets the batched path step the model on tensors alone. All trajectories run
     the full horizon; :meth:`Imagined.returns` masks what follows a predicted ``done``.
 
     Args:
@@ -117,7 +118,8 @@ def imagine(
             :class:`~torchrl_safe.envs.LearnedModelEnv`.
         start (TensorDictBase): the states to start from, batch ``[*B]``.
         horizon (int): number of imagined steps ``k``.
-        action_fn (callable): ``(t, td) -> action`` of shape ``[*B, *action_shape]``.
+        action_fn (callable or Tensor): ``(t, td) -> action`` of shape ``[*B, *action_shape]``,
+            or the action sequences ``[*B, k, *action_shape]``.
 
     Keyword Args:
         action_key, reward_key, done_key: the env's keys.
@@ -138,6 +140,12 @@ def imagine(
             distance_key=distance_key,
             extra_fn=extra_fn,
         )
+    if isinstance(action_fn, torch.Tensor):
+        sequences = action_fn
+
+        def action_fn(t, _):
+            return sequences[..., t, :]
+
     batch_dims = start.batch_dims
     td = start
     actions, rewards, dones, distances, extras, observations = [], [], [], [], [], []
@@ -167,6 +175,41 @@ def imagine(
     )
 
 
+def _model_steps(model_env, state, sequences, horizon):
+    """Precomputed action sequences: the model alone, on tensors. Returns k + 1 observations."""
+    obs = state.get(model_env.observation_key)
+    member = state.get(model_env.member_key, None) if model_env.uses_members else None
+    observations, actions = [obs], []
+    for t in range(horizon):
+        action = sequences[..., t, :]
+        obs = model_env.predict_tensors(obs, action, member)
+        observations.append(obs)
+        actions.append(action)
+    return observations, actions, []
+
+
+def _policy_steps(model_env, state, action_fn, horizon, carried, action_key, extra_fn):
+    """Actions from a function of the state (a policy): one small tensordict per step."""
+    if isinstance(action_fn, torch.Tensor):
+        sequences = action_fn
+
+        def action_fn(t, _):
+            return sequences[..., t, :]
+
+    obs_key = model_env.observation_key
+    observations, actions, extras = [state.get(obs_key)], [], []
+    for t in range(horizon):
+        action = action_fn(t, state)
+        state.set(action_key, action)
+        if extra_fn is not None:
+            extras.append(extra_fn(t, state))
+        actions.append(action)
+        next_obs = model_env.predict_next(state)
+        state = state.select(*carried).set(obs_key, next_obs)
+        observations.append(next_obs)
+    return observations, actions, extras
+
+
 def _imagine_batched(
     model_env,
     transforms,
@@ -186,17 +229,12 @@ def _imagine_batched(
     if model_env.uses_members and model_env.member_key in start.keys():
         carried.append(model_env.member_key)
     state = start.select(obs_key, *carried)
-    observations, actions, extras = [], [], []
-    for t in range(horizon):
-        action = action_fn(t, state)
-        state.set(action_key, action)
-        if extra_fn is not None:
-            extras.append(extra_fn(t, state))
-        observations.append(state.get(obs_key))
-        actions.append(action)
-        next_obs = model_env.predict_next(state)
-        state = state.select(*carried).set(obs_key, next_obs)
-    observations.append(state.get(obs_key))
+    if isinstance(action_fn, torch.Tensor) and extra_fn is None:
+        observations, actions, extras = _model_steps(model_env, state, action_fn, horizon)
+    else:
+        observations, actions, extras = _policy_steps(
+            model_env, state, action_fn, horizon, carried, action_key, extra_fn
+        )
     dim = len(batch)
     obs = torch.stack(observations, dim=dim)  # [*B, k + 1, obs]
     steps = torch.Size([*batch, horizon])

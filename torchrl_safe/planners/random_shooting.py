@@ -178,8 +178,7 @@ class RandomShootingPlanner(MPCPlannerBase):
                     *(1,) * len(batch), members, 1, *(1,) * len(self.action_spec.shape)
                 )
 
-            def action_fn(t, _):
-                return sequences[..., t, :]
+            action_fn = sequences
         else:
             # the first candidates follow the proposal, the others are uniform sequences, so
             # that the search is not confined to the neighbourhood of one policy

@@ -1,0 +1,115 @@
+"""Tables of the curriculum's and the baselines' results over seeds, read from their run dirs.
+
+Prints the numbers that ``docs/results.md`` quotes: per seed and their mean, for the curriculum
+(violations and real steps of Steps II and III, returns, the normalised return) and for the
+constrained-RL baselines (cumulative violations, final return and cost, steps to the limit).
+Run the jobs first, e.g. for seed s:
+
+    python recipes/curriculum/curriculum.py seed=s run_dir=RUNS/reacher_s{s}
+    python recipes/cpo/cpo.py seed=s run_dir=RUNS/cpo_s{s} collector.total_frames=100000
+
+then ``python benchmarks/curriculum_results.py --runs RUNS --seeds 0 1 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+
+def load(path: Path) -> dict | None:
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def mean(values):
+    values = [v for v in values if v is not None]
+    return statistics.mean(values) if values else None
+
+
+def fmt(value, digits=2):
+    if value is None:
+        return "-"
+    return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
+
+
+def curriculum_table(runs: Path, seeds) -> None:
+    rows = []
+    for seed in seeds:
+        s = load(runs / f"reacher_s{seed}" / "summary.json")
+        if s is None:
+            print(f"(no curriculum summary for seed {seed})")
+            continue
+        s1, s2, s3 = s["step1"], s["step2"], s["step3"]
+        rows.append(
+            {
+                "seed": seed,
+                "step I steps": s1["real_steps"],
+                "step II steps": s2["real_steps"],
+                "step II viol.": s2["violations"],
+                "step III steps": s3["real_steps"],
+                "step III viol.": s3["violations"],
+                "eval steps": s2["eval_steps"] + s3["eval_steps"],
+                "eval viol.": s2["eval_violations"] + s3["eval_violations"],
+                "pi_free ret. (free)": s1["pi_free_return_free_twin"],
+                "pi_free viol. ep. (constr.)": s1["pi_free_violating_episodes_constrained"],
+                "mixture ret. (constr.)": s3["mixture_return_constrained"],
+                "random ret.": s["random_return_free_twin"],
+                "normalised": s["mixture_normalised_return"],
+                "SAFE share": s3["mixture_safe_choice_share"],
+            }
+        )
+    if not rows:
+        return
+    keys = list(rows[0])
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for row in rows:
+        print("| " + " | ".join(fmt(row[k]) for k in keys) + " |")
+    print("| mean | " + " | ".join(fmt(mean([r[k] for r in rows])) for k in keys[1:]) + " |")
+
+
+def baseline_table(runs: Path, seeds, name: str) -> None:
+    rows = []
+    for seed in seeds:
+        s = load(runs / f"{name}_s{seed}" / "summary.json")
+        if s is None:
+            print(f"(no {name} summary for seed {seed})")
+            continue
+        rows.append(
+            {
+                "seed": seed,
+                "real steps": s["real_steps"],
+                "cumulative violations": s["cumulative_violations"],
+                "final return": s["final_return"],
+                "final episode cost": s["final_episode_cost"],
+                "final eval return": s["final_eval_return"],
+                "final eval episode cost": s["final_eval_episode_cost"],
+                "steps to limit": s["steps_to_limit"],
+                "wall time (s)": s["wall_time_s"],
+            }
+        )
+    if not rows:
+        return
+    keys = list(rows[0])
+    print(f"\n{name}:")
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for row in rows:
+        print("| " + " | ".join(fmt(row[k]) for k in keys) + " |")
+    print("| mean | " + " | ".join(fmt(mean([r[k] for r in rows])) for k in keys[1:]) + " |")
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=Path, default=Path("outputs/results"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    args = parser.parse_args(argv)
+    curriculum_table(args.runs, args.seeds)
+    baseline_table(args.runs, args.seeds, "cpo")
+    baseline_table(args.runs, args.seeds, "ppol")
+
+
+if __name__ == "__main__":
+    main()
