@@ -62,6 +62,7 @@ mixture:  # Step III: choice imitation
   num_candidates: 64
   horizon: 10
   safety_weight: 1.0  # reward = task_reward + weight * potential field
+  safe_class_weight: 5.0  # weight of the (rare) SAFE labels in the choice imitation loss
   beta: 0.5
   epochs: 20
 

@@ -121,6 +121,14 @@ def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float, random: float) -
         ),
         ("mixture return, constrained task", f"{s3['mixture_return_constrained']:.2f}"),
         ("mixture share of SAFE choices", f"{s3['mixture_safe_choice_share']:.2f}"),
+        (
+            "shielded mixture eval steps / violations",
+            f"{s3['shielded_eval_steps']} / {s3['shielded_eval_violations']:.0f}",
+        ),
+        (
+            "shielded mixture return, constrained task",
+            f"{s3['shielded_mixture_return_constrained']:.2f}",
+        ),
         ("random policy return, free twin", f"{random:.2f}"),
         ("mixture return normalised (random 0, pi_free 1)", f"{score:.2f}"),
         ("plots", str(plots)),

@@ -34,7 +34,7 @@ from torchrl_safe.curriculum import (
 )
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAgger
-from torchrl_safe.planners import ChoicePlanner, PredictedSafety
+from torchrl_safe.planners import ChoicePlanner, PredictedSafety, ShieldedPolicy
 from torchrl_safe.transforms import ViolationCounter
 
 STEP = "step3_mixture"
@@ -88,13 +88,15 @@ def run(cfg: DictConfig) -> dict:
         [pi_free, pi_safe],
         planning_horizon=cfg.mixture.horizon,
         num_candidates=cfg.mixture.num_candidates,
+        safety_margin=cfg.planner.safety_margin,
     )
     logger = make_step_logger(cfg, STEP)
     dagger = DAgger(
         real_env,
         expert,
         mixture,
-        ChoiceImitationLoss(choice),
+        # SAFE labels are rare (most states are far from danger): weigh them up
+        ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
         label_keys=["choice"],
         is_safe=PredictedSafety(model_env, mixture, cfg.mixture.horizon, cfg.planner.safety_margin),
         beta_schedule=cfg.mixture.beta,
@@ -109,35 +111,51 @@ def run(cfg: DictConfig) -> dict:
     )
     art.save("choice.pt", choice.state_dict())
 
-    # the final mixture, acting alone in the constrained task (these steps count too)
+    # the final mixture in the constrained task (these steps count too): acting alone, and
+    # shielded as during training (its action only where predicted safe, else pi_safe's)
+    shielded = ShieldedPolicy(
+        mixture,
+        pi_safe,
+        PredictedSafety(model_env, mixture, cfg.mixture.horizon, cfg.planner.safety_margin),
+        fallback_choice=1,
+    )
     with timeit("eval"), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 30_000)
         rollouts = [
             eval_env.rollout(task.max_episode_steps, mixture, break_when_any_done=True)
             for _ in range(cfg.eval.episodes)
         ]
+        eval_env.set_seed(cfg.seed + 30_000)  # the same episodes, shielded
+        shielded_rollouts = [
+            eval_env.rollout(task.max_episode_steps, shielded, break_when_any_done=True)
+            for _ in range(cfg.eval.episodes)
+        ]
         eval_env.close()
-    art.save(
-        "eval_rollouts.pt",
-        [
-            r.select(
-                "observation", *task.context_keys, "choice", ("next", "reward"), ("next", "cost")
-            )
-            for r in rollouts
-        ],
-    )
-    returns = [float(r["next", "reward"].sum()) for r in rollouts]
-    eval_violations = [int((r["next", "cost"] > 0).sum()) for r in rollouts]
+    keep = ["observation", *task.context_keys, "choice", ("next", "reward"), ("next", "cost")]
+    art.save("eval_rollouts.pt", [r.select(*keep) for r in rollouts])
+    art.save("eval_rollouts_shielded.pt", [r.select(*keep) for r in shielded_rollouts])
+
+    def episode_stats(episodes):
+        returns = [float(r["next", "reward"].sum()) for r in episodes]
+        violations = [int((r["next", "cost"] > 0).sum()) for r in episodes]
+        safe_share = float(torch.cat([r["choice"] for r in episodes]).float().mean())
+        return sum(returns) / len(returns), violations, safe_share
+
+    mixture_return, eval_violations, safe_share = episode_stats(rollouts)
+    shielded_return, shielded_violations, shielded_share = episode_stats(shielded_rollouts)
     real_steps = sum(r["frames"] for r in history)
     summary = {
         "real_steps": real_steps,
         "violations": sum(r.get("violations", 0.0) for r in history),
         "eval_steps": sum(r.numel() for r in rollouts),
         "eval_violations": sum(eval_violations),
-        "mixture_return_constrained": sum(returns) / len(returns),
-        "mixture_safe_choice_share": float(
-            torch.cat([r["choice"] for r in rollouts]).float().mean()
-        ),
+        "mixture_return_constrained": mixture_return,
+        "mixture_safe_choice_share": safe_share,
+        "mixture_violating_episodes": sum(v > 0 for v in eval_violations),
+        "shielded_eval_steps": sum(r.numel() for r in shielded_rollouts),
+        "shielded_eval_violations": sum(shielded_violations),
+        "shielded_mixture_return_constrained": shielded_return,
+        "shielded_safe_choice_share": shielded_share,
         "final_choice_agreement": history[-1]["agreement"],
         "times_s": timeit.todict(),
     }

@@ -54,3 +54,32 @@ def test_open_loop_replans_when_reality_leaves_the_prediction():
     open_loop(moved)
     assert open_loop.planned_calls == 2 and open_loop.open_loop_calls == 0
     assert WALL.in_keys == ["observation"]
+
+
+def test_shielded_policy_falls_back_where_the_action_is_not_predicted_safe():
+    from torchrl_safe.planners import ShieldedPolicy
+
+    env = point_mass_model_env(PointMassEnv())
+    push = TensorDictModule(
+        lambda obs: torch.tensor([1.0, 0.0]).expand(*obs.shape[:-1], 2).clone(),
+        in_keys=["observation"],
+        out_keys=["action"],
+    )
+    shielded = ShieldedPolicy(push, brake(), PredictedSafety(env, brake(), horizon=10))
+    td = PointMassEnv().reset().expand(2).clone()
+    td["observation"] = torch.tensor([[0.6, 0.0, 1.5, 0.0], [-3.0, 0.0, 0.0, 0.0]])
+    out = shielded(td)
+    assert out["shield_override"].tolist() == [True, False]
+    torch.testing.assert_close(out["action"][0], torch.tensor([-1.0, 0.0]))  # braking
+    torch.testing.assert_close(out["action"][1], torch.tensor([1.0, 0.0]))  # its own
+
+
+def test_rank_safe_first_prefers_any_safe_plan():
+    from torchrl_safe.planners import rank_safe_first
+
+    returns = torch.tensor([[5.0, -3.0, 1.0]])
+    distance = torch.tensor([[0.0, 0.5, 0.01]])
+    assert rank_safe_first(returns, distance, 0.05).argmax(-1).item() == 1
+    assert rank_safe_first(returns, distance, None).argmax(-1).item() == 0
+    # nothing predicted safe: the best return wins
+    assert rank_safe_first(returns, torch.zeros(1, 3), 0.05).argmax(-1).item() == 0

@@ -6,15 +6,18 @@ from torchrl_safe.planners.imagination import (
     imagine,
     mask_after_done,
     pointwise_model_env,
+    rank_safe_first,
 )
 from torchrl_safe.planners.random_shooting import RandomShootingPlanner
-from torchrl_safe.planners.shield import OpenLoopPlanner, PredictedSafety
+from torchrl_safe.planners.shield import OpenLoopPlanner, PredictedSafety, ShieldedPolicy
 
 __all__ = [
     "RandomShootingPlanner",
     "ChoicePlanner",
     "OpenLoopPlanner",
     "PredictedSafety",
+    "ShieldedPolicy",
+    "rank_safe_first",
     "imagine",
     "Imagined",
     "mask_after_done",

@@ -12,7 +12,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
-from torchrl_safe.planners.imagination import imagine
+from torchrl_safe.planners.imagination import imagine, rank_safe_first
 from torchrl_safe.planners.random_shooting import expand_candidates, positive_int
 
 __all__ = ["ChoicePlanner"]
@@ -49,7 +49,7 @@ class ChoicePlanner(MPCPlannerBase):
         include_constant (bool): include the ``P`` constant sequences. Default ``True``.
         deterministic_policies (bool): run the sub-policies under
             ``ExplorationType.DETERMINISTIC`` while planning. Default ``True``.
-        action_key, reward_key, done_key, distance_key: as in
+        action_key, reward_key, done_key, distance_key, safety_margin: as in
             :class:`~torchrl_safe.planners.RandomShootingPlanner`.
 
     Reference: Algorithm 3 (lines 17-25) and section 4.4.3 of the thesis.
@@ -84,6 +84,7 @@ class ChoicePlanner(MPCPlannerBase):
         reward_key: NestedKey = "reward",
         done_key: NestedKey = "done",
         distance_key: NestedKey | None = "constraint_distance",
+        safety_margin: float | None = None,
     ):
         super().__init__(env, action_key=action_key)
         policies = list(policies)
@@ -104,6 +105,9 @@ class ChoicePlanner(MPCPlannerBase):
         self.reward_key = reward_key
         self.done_key = done_key
         self.distance_key = distance_key
+        if safety_margin is not None and not safety_margin >= 0:
+            raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
+        self.safety_margin = safety_margin
         self.out_keys = [*self.out_keys, choice_key]
         self.last_plan: TensorDictBase | None = None
 
@@ -153,7 +157,8 @@ class ChoicePlanner(MPCPlannerBase):
                 distance_key=self.distance_key,
             )
             returns = imagined.returns()  # [*B, M]
-            best = returns.argmax(-1)
+            distance = imagined.min_distance()
+            best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
             pick = best.reshape(*batch, 1, 1)
             best_choices = choices.gather(len(batch), pick.expand(*batch, 1, self.planning_horizon))
             best_choices = best_choices.squeeze(len(batch))
@@ -163,7 +168,6 @@ class ChoicePlanner(MPCPlannerBase):
             )
             plan = actions.gather(len(batch), index).squeeze(len(batch))
             best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)
-            distance = imagined.min_distance()
             if distance is None:
                 min_distance = torch.full_like(best_return, torch.inf)
             else:

@@ -30,7 +30,7 @@ from torchrl.envs.transforms import Compose
 
 from torchrl_safe.envs import LearnedModelEnv
 
-__all__ = ["imagine", "Imagined", "mask_after_done", "pointwise_model_env"]
+__all__ = ["imagine", "Imagined", "mask_after_done", "pointwise_model_env", "rank_safe_first"]
 
 ActionFn = Callable[[int, TensorDictBase], torch.Tensor] | torch.Tensor
 
@@ -58,6 +58,21 @@ class Imagined:
         return torch.where(alive, self.distances, torch.full_like(self.distances, torch.inf)).amin(
             -1
         )
+
+
+def rank_safe_first(
+    returns: torch.Tensor, min_distance: torch.Tensor | None, margin: float | None
+) -> torch.Tensor:
+    """Scores that rank every candidate keeping ``min_distance > margin`` above every other.
+
+    Within each group the order is by return. With ``margin=None`` (or no distances) the
+    returns are the scores.
+    """
+    if margin is None or min_distance is None:
+        return returns
+    safe = min_distance > margin
+    span = (returns.amax(-1, keepdim=True) - returns.amin(-1, keepdim=True)) + 1.0
+    return torch.where(safe, returns, returns - span)
 
 
 def mask_after_done(values: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
-from torchrl_safe.planners.imagination import Imagined, imagine
+from torchrl_safe.planners.imagination import Imagined, imagine, rank_safe_first
 
 __all__ = ["RandomShootingPlanner", "expand_candidates", "positive_int"]
 
@@ -95,6 +95,10 @@ class RandomShootingPlanner(MPCPlannerBase):
         action_key, reward_key, done_key (NestedKey): the env's keys.
         distance_key (NestedKey): the constraint distance on the env's output (written by a
             :class:`~torchrl_safe.transforms.ConstraintDistance`); ``None`` to ignore safety.
+        safety_margin (float): if given, every candidate whose smallest predicted distance
+            stays above it is ranked above every candidate that does not (by return within
+            each group): a predicted-unsafe plan is chosen only when no plan is predicted
+            safe. Default ``None`` (rank by return alone).
         write_plan (bool): also write ``plan_actions`` ``[*B, k, *A]``, ``plan_return`` and
             ``plan_min_distance`` ``[*B]`` to the output tensordict. Default ``False``.
 
@@ -133,6 +137,7 @@ class RandomShootingPlanner(MPCPlannerBase):
         reward_key: NestedKey = "reward",
         done_key: NestedKey = "done",
         distance_key: NestedKey | None = "constraint_distance",
+        safety_margin: float | None = None,
         write_plan: bool = False,
     ):
         super().__init__(env, action_key=action_key)
@@ -151,6 +156,9 @@ class RandomShootingPlanner(MPCPlannerBase):
         self.reward_key = reward_key
         self.done_key = done_key
         self.distance_key = distance_key
+        if safety_margin is not None and not safety_margin >= 0:
+            raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
+        self.safety_margin = safety_margin
         self.write_plan = bool(write_plan)
         self.last_plan: TensorDictBase | None = None
         if write_plan:
@@ -228,7 +236,7 @@ class RandomShootingPlanner(MPCPlannerBase):
         with torch.no_grad():
             imagined = self._imagine(td)
             returns, distance, actions, observations = self._score(imagined, batch)
-            best = returns.argmax(-1)
+            best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
             plan = _take(actions, best, len(batch))
             predicted = None if observations is None else _take(observations, best, len(batch))
             best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)

@@ -16,7 +16,7 @@ from torchrl_safe.planners.random_shooting import (
     positive_int,
 )
 
-__all__ = ["PredictedSafety", "OpenLoopPlanner"]
+__all__ = ["PredictedSafety", "OpenLoopPlanner", "ShieldedPolicy"]
 
 
 class PredictedSafety:
@@ -194,3 +194,69 @@ class OpenLoopPlanner(TensorDictModuleBase):
                 self._queue = [(actions[i], predicted[i]) for i in range(1, actions.shape[0])]
             self._expected = predicted[0]
         return out
+
+
+class ShieldedPolicy(TensorDictModuleBase):
+    """A policy whose action runs only where it is predicted safe, else a fallback's.
+
+    .. math::
+
+        a = \\begin{cases} \\pi(s) & \\text{if safe}(s, \\pi(s)) \\\\
+            \\pi_{\\text{fallback}}(s) & \\text{otherwise} \\end{cases}
+
+    ``is_safe`` is typically a :class:`PredictedSafety`. The policy's other outputs (e.g. a
+    mixture's ``choice``) are kept; ``override_key`` (bool, batch shape) tells where the
+    fallback acted, and with ``fallback_choice`` set, ``choice_key`` is set to it there (for a
+    mixture whose fallback is its SAFE policy).
+
+    Args:
+        policy (TensorDictModuleBase): the policy to shield.
+        fallback (TensorDictModuleBase): what acts where ``policy``'s action is not safe.
+        is_safe (callable): ``td -> bool tensor``, ``td`` holding the proposed action.
+
+    Keyword Args:
+        action_key, override_key, choice_key (NestedKey): the keys.
+        fallback_choice (int): the choice index of ``fallback`` in a mixture.
+    """
+
+    def __init__(
+        self,
+        policy: TensorDictModuleBase,
+        fallback: TensorDictModuleBase,
+        is_safe,
+        *,
+        action_key: NestedKey = "action",
+        override_key: NestedKey = "shield_override",
+        choice_key: NestedKey = "choice",
+        fallback_choice: int | None = None,
+    ):
+        super().__init__()
+        if not callable(is_safe):
+            raise TypeError("is_safe must be a callable td -> bool tensor.")
+        self.policy = policy
+        self.fallback = fallback
+        self.is_safe = is_safe
+        self.action_key = action_key
+        self.override_key = override_key
+        self.choice_key = choice_key
+        self.fallback_choice = fallback_choice
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, *fallback.in_keys]))
+        self.out_keys = list(dict.fromkeys([*policy.out_keys, action_key, override_key]))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        proposed = self.policy(tensordict.copy())
+        safe = self.is_safe(proposed).reshape(tensordict.batch_size)
+        for key in self.policy.out_keys:
+            tensordict.set(key, proposed.get(key))
+        if not bool(safe.all()):
+            fallback = self.fallback(tensordict.copy()).get(self.action_key)
+            action = proposed.get(self.action_key)
+            mask = safe.reshape(*safe.shape, *(1,) * (action.dim() - safe.dim()))
+            tensordict.set(self.action_key, torch.where(mask, action, fallback))
+            if self.fallback_choice is not None and self.choice_key in tensordict.keys():
+                choice = tensordict.get(self.choice_key)
+                tensordict.set(
+                    self.choice_key,
+                    torch.where(safe, choice, torch.full_like(choice, self.fallback_choice)),
+                )
+        return tensordict.set(self.override_key, ~safe)
