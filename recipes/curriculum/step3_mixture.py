@@ -34,7 +34,13 @@ from torchrl_safe.curriculum import (
 )
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAgger
-from torchrl_safe.planners import ChoicePlanner, PredictedSafety, ShieldedPolicy
+from torchrl_safe.planners import (
+    ChoicePlanner,
+    FallbackPlanner,
+    PredictedSafety,
+    RandomShootingPlanner,
+    ShieldedPolicy,
+)
 from torchrl_safe.transforms import ViolationCounter
 
 STEP = "step3_mixture"
@@ -83,13 +89,30 @@ def run(cfg: DictConfig) -> dict:
     )
     choice = make_choice_module(cfg, real_env, keys)
     mixture = MixtureActor(choice, [pi_free, pi_safe], mode="argmax")
-    expert = ChoicePlanner(
+    choice_planner = ChoicePlanner(
         model_env,
         [pi_free, pi_safe],
         planning_horizon=cfg.mixture.horizon,
         num_candidates=cfg.mixture.num_candidates,
         safety_margin=cfg.planner.safety_margin,
     )
+    # where no choice sequence is predicted safe, Step II's safeguard planner (free to pick any
+    # action) acts instead, labelled SAFE: what runs in the real env must be predicted safe
+    safeguard_env = make_model_env(
+        model,
+        real_env,
+        cfg.env.task,
+        coef=cfg.planner.potential_coef,
+        eps=cfg.planner.potential_eps,
+        mode="replace",
+    )
+    safeguard = RandomShootingPlanner(
+        safeguard_env,
+        planning_horizon=cfg.planner.horizon,
+        num_candidates=cfg.planner.num_candidates,
+        safety_margin=cfg.planner.safety_margin,
+    )
+    expert = FallbackPlanner(choice_planner, safeguard, margin=cfg.planner.safety_margin)
     logger = make_step_logger(cfg, STEP)
     dagger = DAgger(
         real_env,
@@ -157,6 +180,7 @@ def run(cfg: DictConfig) -> dict:
         "shielded_mixture_return_constrained": shielded_return,
         "shielded_safe_choice_share": shielded_share,
         "final_choice_agreement": history[-1]["agreement"],
+        "expert_fallback_calls": expert.fallback_calls,
         "times_s": timeit.todict(),
     }
     log_metrics(

@@ -83,3 +83,27 @@ def test_rank_safe_first_prefers_any_safe_plan():
     assert rank_safe_first(returns, distance, None).argmax(-1).item() == 0
     # nothing predicted safe: the best return wins
     assert rank_safe_first(returns, torch.zeros(1, 3), 0.05).argmax(-1).item() == 0
+
+
+def test_fallback_planner_acts_where_no_choice_sequence_is_predicted_safe():
+    from torchrl_safe.planners import ChoicePlanner, FallbackPlanner
+
+    real = PointMassEnv()
+    env = point_mass_model_env(real)
+    push = TensorDictModule(
+        lambda obs: torch.tensor([1.0, 0.0]).expand(*obs.shape[:-1], 2).clone(),
+        in_keys=["observation"],
+        out_keys=["action"],
+    )
+    choice = ChoicePlanner(env, [push, push], planning_horizon=8, num_candidates=4)
+    backup = RandomShootingPlanner(env, planning_horizon=8, num_candidates=200)
+    expert = FallbackPlanner(choice, backup, margin=0.0)
+    torch.manual_seed(0)
+    td = real.reset()
+    td["observation"] = torch.tensor([0.5, 0.0, 1.0, 0.0])  # both choices crash
+    out = expert(td)
+    assert bool(out["expert_fallback"]) and out["choice"].item() == 1
+    assert expert.fallback_calls == 1
+    far = real.reset()
+    far["observation"] = torch.tensor([-3.0, 0.0, 0.0, 0.0])  # nothing in reach: no fallback
+    assert not bool(expert(far)["expert_fallback"])

@@ -9,12 +9,18 @@ from torchrl_safe.planners.imagination import (
     rank_safe_first,
 )
 from torchrl_safe.planners.random_shooting import RandomShootingPlanner
-from torchrl_safe.planners.shield import OpenLoopPlanner, PredictedSafety, ShieldedPolicy
+from torchrl_safe.planners.shield import (
+    FallbackPlanner,
+    OpenLoopPlanner,
+    PredictedSafety,
+    ShieldedPolicy,
+)
 
 __all__ = [
     "RandomShootingPlanner",
     "ChoicePlanner",
     "OpenLoopPlanner",
+    "FallbackPlanner",
     "PredictedSafety",
     "ShieldedPolicy",
     "rank_safe_first",

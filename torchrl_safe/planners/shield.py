@@ -16,7 +16,7 @@ from torchrl_safe.planners.random_shooting import (
     positive_int,
 )
 
-__all__ = ["PredictedSafety", "OpenLoopPlanner", "ShieldedPolicy"]
+__all__ = ["PredictedSafety", "OpenLoopPlanner", "ShieldedPolicy", "FallbackPlanner"]
 
 
 class PredictedSafety:
@@ -260,3 +260,66 @@ class ShieldedPolicy(TensorDictModuleBase):
                     torch.where(safe, choice, torch.full_like(choice, self.fallback_choice)),
                 )
         return tensordict.set(self.override_key, ~safe)
+
+
+class FallbackPlanner(TensorDictModuleBase):
+    """A planner whose action is replaced by a fallback's where its plan is not predicted safe.
+
+    After ``primary`` plans, where its best plan's smallest predicted constraint distance
+    (``primary.last_plan["plan_min_distance"]``) is not above ``margin``, the action of
+    ``fallback`` (e.g. the random-shooting safeguard of Step II, which can choose any action)
+    is used instead, and ``choice_key`` is set to ``fallback_choice`` there (SAFE, for the
+    choice planner of Step III). ``fallback_key`` (bool, batch shape) tells where.
+
+    Args:
+        primary: a planner exposing ``last_plan`` (:class:`ChoicePlanner`,
+            :class:`RandomShootingPlanner`).
+        fallback (TensorDictModuleBase): what acts where the primary's plan is not safe.
+        margin (float): the predicted distance a plan must keep.
+
+    Keyword Args:
+        action_key, choice_key, fallback_key (NestedKey): the keys.
+        fallback_choice (int): written to ``choice_key`` where the fallback acts.
+    """
+
+    def __init__(
+        self,
+        primary: TensorDictModuleBase,
+        fallback: TensorDictModuleBase,
+        margin: float = 0.0,
+        *,
+        action_key: NestedKey = "action",
+        choice_key: NestedKey = "choice",
+        fallback_key: NestedKey = "expert_fallback",
+        fallback_choice: int | None = 1,
+    ):
+        super().__init__()
+        if not margin >= 0:
+            raise ValueError(f"margin must be >= 0, got {margin!r}.")
+        self.primary = primary
+        self.fallback = fallback
+        self.margin = float(margin)
+        self.action_key = action_key
+        self.choice_key = choice_key
+        self.fallback_key = fallback_key
+        self.fallback_choice = fallback_choice
+        self.in_keys = list(primary.in_keys)
+        self.out_keys = list(dict.fromkeys([*primary.out_keys, action_key, fallback_key]))
+        self.fallback_calls = 0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.primary(tensordict)
+        unsafe = ~(self.primary.last_plan["plan_min_distance"] > self.margin)
+        if bool(unsafe.any()):
+            self.fallback_calls += int(unsafe.sum())
+            action = out.get(self.action_key)
+            backup = self.fallback(tensordict.copy()).get(self.action_key)
+            mask = unsafe.reshape(*unsafe.shape, *(1,) * (action.dim() - unsafe.dim()))
+            out.set(self.action_key, torch.where(mask, backup, action))
+            if self.fallback_choice is not None and self.choice_key in out.keys():
+                choice = out.get(self.choice_key)
+                out.set(
+                    self.choice_key,
+                    torch.where(unsafe, torch.full_like(choice, self.fallback_choice), choice),
+                )
+        return out.set(self.fallback_key, unsafe)
