@@ -128,17 +128,8 @@ def make_policy_network(
             activation_class=activation_class(activation),
         )
 
-        class Squash(nn.Module):
-            def __init__(self):
-                super().__init__()
-                self.register_buffer("low", low.clone())
-                self.register_buffer("high", high.clone())
-
-            def forward(self, x):
-                return self.low + (self.high - self.low) * (torch.tanh(x) + 1) / 2
-
         concat, _ = _concat_for(env, in_keys)
-        return TensorDictModule(_Chain(concat, net, Squash()), in_keys, ["action"])
+        return TensorDictModule(_Chain(concat, net, _ScaledTanh(low, high)), in_keys, ["action"])
     net = _Chain(
         _concat_for(env, in_keys)[0],
         MLP(
@@ -180,6 +171,18 @@ class _Concat(nn.Module):
             x.flatten(-n) if n > 1 else x for x, n in zip(inputs, self.event_ndims, strict=True)
         ]
         return torch.cat(flat, dim=-1)
+
+
+class _ScaledTanh(nn.Module):
+    """Maps the real line onto the action box ``[low, high]``."""
+
+    def __init__(self, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.register_buffer("low", low.clone())
+        self.register_buffer("high", high.clone())
+
+    def forward(self, x):
+        return self.low + (self.high - self.low) * (torch.tanh(x) + 1) / 2
 
 
 class _Chain(nn.Module):
