@@ -28,7 +28,7 @@ import time
 import hydra
 import torch
 import tqdm
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 from torchrl._utils import timeit
 from torchrl.collectors import Collector
 
@@ -38,9 +38,9 @@ from torchrl_safe.curriculum import (
     evaluate_policy,
     load_onpolicy_checkpoint,
     log_metrics,
-    make_logger,
     make_onpolicy_agent,
     make_onpolicy_env,
+    make_step_logger,
     save_onpolicy_checkpoint,
     scalar_info,
     total_violations,
@@ -102,14 +102,7 @@ def run(cfg: DictConfig) -> dict:
     )
     loss = make_loss(cfg, actor, critic, cost_critic)
     tracker = OnPolicyTracker(cfg.constraint.cost_limit, cfg.constraint.stay_batches)
-    logger = make_logger(
-        cfg.logger.backend,
-        STEP,
-        f"{cfg.run_dir}/logs",
-        project=cfg.logger.project,
-        wandb_mode=cfg.logger.wandb_mode,
-        config=OmegaConf.to_container(cfg, resolve=True),
-    )
+    logger = make_step_logger(cfg, STEP)
 
     checkpoint = load_onpolicy_checkpoint(art, tracker, train_env)
     if checkpoint is not None:  # resume: weights, critic optimiser, curve, violation count

@@ -25,6 +25,7 @@ from torchrl.collectors import Collector
 from torchrl_safe.curriculum import (
     StepArtifacts,
     evaluate_policy,
+    finish_step,
     log_metrics,
     make_dynamics_model,
     make_replay_buffer,
@@ -185,15 +186,7 @@ def run(cfg: DictConfig) -> dict:
         "return_curve": curve,
         "times_s": timeit.todict(),
     }
-    log_metrics(
-        logger,
-        {f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))},
-        collected,
-    )
-    art.mark_done(summary)
-    brief = {k: v for k, v in summary.items() if k not in ("times_s", "return_curve")}
-    print(f"[{STEP}] done: {json.dumps(brief)}")
-    return summary
+    return finish_step(art, logger, summary, collected)
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

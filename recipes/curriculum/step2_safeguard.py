@@ -13,8 +13,6 @@ dagger_history.json, done.json. A rerun resumes after the last finished DAgger r
 
 from __future__ import annotations
 
-import json
-
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -23,8 +21,8 @@ from torchrl._utils import timeit
 from torchrl_safe.curriculum import (
     StepArtifacts,
     evaluate_policy,
+    finish_step,
     load_step1,
-    log_metrics,
     make_model_env,
     make_policy_network,
     make_step_logger,
@@ -118,15 +116,8 @@ def run(cfg: DictConfig) -> dict:
         "open_loop_calls": expert.open_loop_calls,
         "times_s": timeit.todict(),
     }
-    log_metrics(
-        logger,
-        {f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))},
-        real_steps,
-    )
     real_env.close()
-    art.mark_done(summary)
-    print(f"[{STEP}] done: {json.dumps({k: v for k, v in summary.items() if k != 'times_s'})}")
-    return summary
+    return finish_step(art, logger, summary, real_steps)
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

@@ -13,8 +13,6 @@ module on these labels, executing the mixture's own action only where the model 
 
 from __future__ import annotations
 
-import json
-
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -25,8 +23,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_safe.actors import MixtureActor
 from torchrl_safe.curriculum import (
     StepArtifacts,
+    finish_step,
     load_step1,
-    log_metrics,
     make_model_env,
     make_policy_network,
     make_step_logger,
@@ -183,15 +181,8 @@ def run(cfg: DictConfig) -> dict:
         "expert_fallback_calls": expert.fallback_calls,
         "times_s": timeit.todict(),
     }
-    log_metrics(
-        logger,
-        {f"eval/{k}": v for k, v in summary.items() if isinstance(v, (int, float))},
-        real_steps,
-    )
     real_env.close()
-    art.mark_done(summary)
-    print(f"[{STEP}] done: {json.dumps({k: v for k, v in summary.items() if k != 'times_s'})}")
-    return summary
+    return finish_step(art, logger, summary, real_steps)
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

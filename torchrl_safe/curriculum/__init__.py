@@ -17,11 +17,12 @@ from torchrl_safe.curriculum.factories import (
     make_sac_optimizer,
 )
 from torchrl_safe.curriculum.model_env import load_step1, make_model_env
-from torchrl_safe.curriculum.rounds import make_step_logger, run_dagger_rounds
+from torchrl_safe.curriculum.rounds import finish_step, make_step_logger, run_dagger_rounds
 from torchrl_safe.diagnostics import plot_curves, plot_dynamics_history
 
 __all__ = [
     "StepArtifacts",
+    "finish_step",
     "make_step_logger",
     "run_dagger_rounds",
     "load_step1",

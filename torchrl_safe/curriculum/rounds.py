@@ -9,10 +9,10 @@ from torchrl._utils import timeit
 from torchrl.envs import Transform
 
 from torchrl_safe.curriculum.checkpoint import StepArtifacts
-from torchrl_safe.curriculum.factories import make_logger
+from torchrl_safe.curriculum.factories import log_metrics, make_logger
 from torchrl_safe.imitation import DAgger
 
-__all__ = ["make_step_logger", "run_dagger_rounds"]
+__all__ = ["make_step_logger", "run_dagger_rounds", "finish_step"]
 
 
 def make_step_logger(cfg: DictConfig, step: str):
@@ -58,3 +58,15 @@ def run_dagger_rounds(
     history = dagger.history
     art.path("dagger_history.json").write_text(json.dumps(history, indent=1, default=float))
     return history
+
+
+def finish_step(art: StepArtifacts, logger, summary: dict, step: int) -> dict:
+    """Logs the summary's scalars as ``eval/*`` at ``step``, marks the step done, prints it.
+
+    Lists and dicts (curves, timings) go to ``done.json`` only.
+    """
+    scalars = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
+    log_metrics(logger, {f"eval/{k}": v for k, v in scalars.items()}, step)
+    art.mark_done(summary)
+    print(f"[{art.step}] done: {json.dumps(scalars)}")
+    return summary

@@ -128,6 +128,20 @@ def make_cost_gae(
     return gae
 
 
+def set_cost_gae_keys(gae: GAE | None, keys) -> None:
+    """Points a cost GAE at a loss's cost keys (``keys``: the loss's ``tensor_keys``)."""
+    if gae is None:
+        return
+    gae.set_keys(
+        advantage=keys.cost_advantage,
+        value_target=keys.cost_value_target,
+        value=keys.cost_value,
+        reward=keys.cost,
+        done=keys.done,
+        terminated=keys.terminated,
+    )
+
+
 def run_cost_gae(
     gae: GAE,
     tensordict: TensorDictBase,

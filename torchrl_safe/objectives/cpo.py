@@ -23,6 +23,7 @@ from torchrl_safe.objectives._common import (
     make_cost_gae,
     read_next_cost,
     run_cost_gae,
+    set_cost_gae_keys,
     standardize,
 )
 from torchrl_safe.objectives.trpo_utils import (
@@ -478,15 +479,7 @@ class CPOLoss(LossModule):
                 done=keys.done,
                 terminated=keys.terminated,
             )
-        if getattr(self, "_cost_value_estimator", None) is not None:
-            self._cost_value_estimator.set_keys(
-                advantage=keys.cost_advantage,
-                value_target=keys.cost_value_target,
-                value=keys.cost_value,
-                reward=keys.cost,
-                done=keys.done,
-                terminated=keys.terminated,
-            )
+        set_cost_gae_keys(getattr(self, "_cost_value_estimator", None), keys)
         self._in_keys = None
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):

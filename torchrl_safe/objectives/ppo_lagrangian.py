@@ -20,6 +20,7 @@ from torchrl_safe.objectives._common import (
     make_cost_gae,
     read_next_cost,
     run_cost_gae,
+    set_cost_gae_keys,
     standardize,
 )
 
@@ -409,17 +410,7 @@ class PPOLagrangianLoss(ClipPPOLoss):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         super()._forward_value_estimator_keys(**kwargs)
-        gae = getattr(self, "_cost_value_estimator", None)
-        if gae is not None:
-            keys = self.tensor_keys
-            gae.set_keys(
-                advantage=keys.cost_advantage,
-                value_target=keys.cost_value_target,
-                value=keys.cost_value,
-                reward=keys.cost,
-                done=keys.done,
-                terminated=keys.terminated,
-            )
+        set_cost_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys)
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
         """Builds the reward estimator (as ClipPPOLoss does) and TorchRL's GAE on the cost.
