@@ -21,17 +21,21 @@ not), and Step I of the curriculum runs in the constraint-free twin, where nothi
 
 from __future__ import annotations
 
-import subprocess
 import sys
-import time
 from pathlib import Path
+
+# the repository root, so that the shared recipe glue imports as recipes.common
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+import subprocess
+import time
 
 import hydra
 from omegaconf import DictConfig
 from torchrl._utils import timeit
 
-from torchrl_safe.curriculum import write_json_atomic
-from torchrl_safe.diagnostics import (
+from recipes.common import write_json_atomic
+from recipes.common.compare import (
     load_baseline_run,
     load_curriculum_run,
     plot_return_and_violations,

@@ -13,9 +13,14 @@ and the Figure 4.3 analogue (positions coloured by the mixture's choice).
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# the repository root, so that the shared recipe glue imports as recipes.common
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
 import json
 import time
-from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
@@ -26,8 +31,8 @@ from step2_safeguard import run as run_step2
 from step3_mixture import run as run_step3
 from torchrl.envs.utils import RandomPolicy
 
-from torchrl_safe.curriculum import StepArtifacts, evaluate_policy, plot_curves
-from torchrl_safe.diagnostics import plot_choice_paths
+from recipes.common import StepArtifacts, evaluate_policy
+from torchrl_safe.diagnostics import plot_choice_paths, plot_curves
 from torchrl_safe.envs import get_task, make_constraint, make_env
 
 

@@ -13,6 +13,12 @@ collected transitions.
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# the repository root, so that the shared recipe glue imports as recipes.common
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
 import json
 
 import hydra
@@ -22,7 +28,7 @@ from omegaconf import DictConfig
 from torchrl._utils import timeit
 from torchrl.collectors import Collector
 
-from torchrl_safe.curriculum import (
+from recipes.common import (
     StepArtifacts,
     evaluate_policy,
     finish_step,
@@ -33,8 +39,8 @@ from torchrl_safe.curriculum import (
     make_sac_loss,
     make_sac_optimizer,
     make_step_logger,
-    plot_dynamics_history,
 )
+from torchrl_safe.diagnostics import plot_dynamics_history
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.models import DynamicsTrainer, train_val_gap
 

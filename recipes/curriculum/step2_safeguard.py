@@ -13,12 +13,18 @@ dagger_history.json, done.json. A rerun resumes after the last finished DAgger r
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# the repository root, so that the shared recipe glue imports as recipes.common
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
 import hydra
 import torch
 from omegaconf import DictConfig
 from torchrl._utils import timeit
 
-from torchrl_safe.curriculum import (
+from recipes.common import (
     StepArtifacts,
     evaluate_policy,
     finish_step,

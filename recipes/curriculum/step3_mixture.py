@@ -13,6 +13,12 @@ module on these labels, executing the mixture's own action only where the model 
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# the repository root, so that the shared recipe glue imports as recipes.common
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
 import hydra
 import torch
 from omegaconf import DictConfig
@@ -20,16 +26,17 @@ from tensordict.nn import TensorDictModule
 from torchrl._utils import timeit
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_safe.actors import MixtureActor
-from torchrl_safe.curriculum import (
+from recipes.common import (
     StepArtifacts,
     finish_step,
     load_step1,
     make_model_env,
     make_policy_network,
     make_step_logger,
+    mlp_over,
     run_dagger_rounds,
 )
+from torchrl_safe.actors import MixtureActor
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAgger
 from torchrl_safe.planners import (
@@ -46,16 +53,11 @@ STEP = "step3_mixture"
 
 def make_choice_module(cfg, env, keys):
     """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}."""
-    net = make_policy_network(
-        env, cfg.network.choice_hidden_sizes, cfg.network.activation, keys, stochastic=False
-    )
-    # reuse the feature concatenation and the MLP; the head is the two logits
-    chain = net.module
-    mlp = chain.rest[0]
-    last = mlp[-1]
-    mlp[-1] = torch.nn.Linear(last.in_features, 2)
-    chain.rest = torch.nn.ModuleList([mlp])
-    return TensorDictModule(chain, in_keys=keys, out_keys=["choice_logits"])
+    net = mlp_over(env, keys, 2, cfg.network.choice_hidden_sizes, cfg.network.activation)
+    module = TensorDictModule(net, in_keys=keys, out_keys=["choice_logits"])
+    with torch.no_grad():
+        module(env.fake_tensordict())  # initialise the lazy first layer
+    return module
 
 
 def run(cfg: DictConfig) -> dict:

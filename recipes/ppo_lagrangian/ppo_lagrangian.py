@@ -22,6 +22,12 @@ last checkpoint.
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+# the repository root, so that the shared recipe glue imports as recipes.common
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
 import json
 import time
 
@@ -32,7 +38,7 @@ from omegaconf import DictConfig
 from torchrl._utils import timeit
 from torchrl.collectors import Collector
 
-from torchrl_safe.curriculum import (
+from recipes.common import (
     OnPolicyTracker,
     StepArtifacts,
     evaluate_policy,

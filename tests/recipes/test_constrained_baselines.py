@@ -11,7 +11,7 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from torchrl_safe.curriculum import OnPolicyTracker, steps_to_limit
+from recipes.common import OnPolicyTracker, steps_to_limit
 from torchrl_safe.objectives import CPO_CASES
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -6,9 +6,12 @@ held-out split and early stopping (thesis chapter 3, Algorithm 3 line 3).
 """
 
 from torchrl_safe.models.dynamics import MEMBER_MODES, DynamicsModel, EnsembleLinear
+from torchrl_safe.models.mlp import ConcatInputs, MultiInputMLP
 from torchrl_safe.models.trainer import DynamicsTrainer, train_val_gap, transitions_from
 
 __all__ = [
+    "ConcatInputs",
+    "MultiInputMLP",
     "DynamicsModel",
     "DynamicsTrainer",
     "EnsembleLinear",

@@ -28,10 +28,10 @@ from tensordict import TensorDictBase
 from tensordict.nn import AddStateIndependentNormalScale, InteractionType, TensorDictModule
 from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.modules.distributions import TanhNormal
 
-from torchrl_safe.curriculum.factories import _Chain, _concat_for, activation_class
+from recipes.common.factories import mlp_over
 from torchrl_safe.envs import make_env
 from torchrl_safe.objectives import episode_cost_estimate
 from torchrl_safe.transforms import ViolationCounter
@@ -106,12 +106,8 @@ def make_onpolicy_agent(
     in_keys = list(in_keys)
     action_spec = env.action_spec_unbatched
     act_dim = action_spec.shape[-1]
-    act = activation_class(activation)
-    net = _Chain(
-        _concat_for(env, in_keys)[0],
-        MLP(num_cells=list(hidden_sizes), out_features=act_dim, activation_class=act),
-        AddStateIndependentNormalScale(act_dim, init_value=math.log(init_scale)),
-    )
+    scale = AddStateIndependentNormalScale(act_dim, init_value=math.log(init_scale))
+    net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, scale)
     actor = ProbabilisticActor(
         TensorDictModule(net, in_keys=in_keys, out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
@@ -127,10 +123,8 @@ def make_onpolicy_agent(
     )
 
     def critic(out_key: str) -> ValueOperator:
-        mlp = MLP(num_cells=list(hidden_sizes), out_features=1, activation_class=act)
-        return ValueOperator(
-            _Chain(_concat_for(env, in_keys)[0], mlp), in_keys=in_keys, out_keys=[out_key]
-        )
+        mlp = mlp_over(env, in_keys, 1, hidden_sizes, activation)
+        return ValueOperator(mlp, in_keys=in_keys, out_keys=[out_key])
 
     value, cost_value = critic("state_value"), critic("cost_value")
     if env.device is not None:
@@ -296,7 +290,7 @@ class OnPolicyTracker:
 
     def record_eval(self, result: dict[str, float]) -> dict:
         """Books a deterministic evaluation (what
-        :func:`~torchrl_safe.curriculum.evaluate_policy` returns) at the current steps."""
+        :func:`~recipes.common.evaluate_policy` returns) at the current steps."""
         point = {
             "steps": self.frames,
             "return": result["return"],
@@ -372,7 +366,7 @@ class OnPolicyTracker:
 def save_onpolicy_checkpoint(art, tracker: OnPolicyTracker, env: EnvBase, **state) -> None:
     """Checkpoints ``state`` (weights, optimisers) with the tracker and the violation count.
 
-    ``art`` is the run's :class:`~torchrl_safe.curriculum.StepArtifacts` (atomic writes);
+    ``art`` is the run's :class:`~recipes.common.StepArtifacts` (atomic writes);
     the curve is rewritten too, so ``curve.json`` is current even while the run goes on.
     """
     art.save_checkpoint(

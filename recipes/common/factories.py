@@ -12,13 +12,13 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, ProbabilisticActor, ValueOperator
+from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.modules.distributions import TanhNormal
 from torchrl.objectives import SoftUpdate
 from torchrl.objectives.sac import SACLoss
 from torchrl.record.loggers import Logger, get_logger
 
-from torchrl_safe.models import DynamicsModel
+from torchrl_safe.models import DynamicsModel, MultiInputMLP
 
 __all__ = [
     "ACTIVATIONS",
@@ -29,6 +29,8 @@ __all__ = [
     "make_sac_loss",
     "make_sac_optimizer",
     "make_policy_network",
+    "mlp_over",
+    "ScaledTanh",
     "make_dynamics_model",
 ]
 
@@ -104,6 +106,28 @@ def make_replay_buffer(size: int, batch_size: int, device=None) -> TensorDictRep
     )
 
 
+def mlp_over(
+    env: EnvBase,
+    in_keys: Sequence[str],
+    out_features: int,
+    hidden_sizes: Sequence[int],
+    activation: str,
+    head: nn.Module | None = None,
+) -> MultiInputMLP:
+    """A :class:`~torchrl_safe.models.MultiInputMLP` over ``in_keys`` of ``env`` (observation,
+    context and action keys)."""
+    spec = env.full_observation_spec_unbatched.clone()
+    spec.update(env.full_action_spec_unbatched)
+    return MultiInputMLP.from_spec(
+        spec,
+        list(in_keys),
+        out_features=out_features,
+        num_cells=list(hidden_sizes),
+        activation_class=activation_class(activation),
+        head=head,
+    )
+
+
 def make_policy_network(
     env: EnvBase,
     hidden_sizes: Sequence[int],
@@ -122,21 +146,14 @@ def make_policy_network(
     in_keys = list(in_keys)
     if not stochastic:
         low, high = action_spec.space.low, action_spec.space.high
-        net = MLP(
-            num_cells=list(hidden_sizes),
-            out_features=act_dim,
-            activation_class=activation_class(activation),
-        )
-
-        concat, _ = _concat_for(env, in_keys)
-        return TensorDictModule(_Chain(concat, net, _ScaledTanh(low, high)), in_keys, ["action"])
-    net = _Chain(
-        _concat_for(env, in_keys)[0],
-        MLP(
-            num_cells=list(hidden_sizes),
-            out_features=2 * act_dim,
-            activation_class=activation_class(activation),
-        ),
+        net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, ScaledTanh(low, high))
+        return TensorDictModule(net, in_keys, ["action"])
+    net = mlp_over(
+        env,
+        in_keys,
+        2 * act_dim,
+        hidden_sizes,
+        activation,
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=scale_lb),
     )
     module = TensorDictModule(net, in_keys=in_keys, out_keys=["loc", "scale"])
@@ -155,25 +172,7 @@ def make_policy_network(
     )
 
 
-class _Concat(nn.Module):
-    """Concatenates the inputs (observation and context keys) into one feature vector.
-
-    ``event_ndims[i]`` is the number of trailing dims of input ``i`` that make one value (2
-    for ``obstacles`` of shape ``[*B, K, 2]``): they are flattened before concatenation.
-    """
-
-    def __init__(self, event_ndims: Sequence[int]):
-        super().__init__()
-        self.event_ndims = list(event_ndims)
-
-    def forward(self, *inputs):
-        flat = [
-            x.flatten(-n) if n > 1 else x for x, n in zip(inputs, self.event_ndims, strict=True)
-        ]
-        return torch.cat(flat, dim=-1)
-
-
-class _ScaledTanh(nn.Module):
+class ScaledTanh(nn.Module):
     """Maps the real line onto the action box ``[low, high]``."""
 
     def __init__(self, low: torch.Tensor, high: torch.Tensor):
@@ -185,28 +184,6 @@ class _ScaledTanh(nn.Module):
         return self.low + (self.high - self.low) * (torch.tanh(x) + 1) / 2
 
 
-class _Chain(nn.Module):
-    """Like :class:`torch.nn.Sequential`, but the first module takes several inputs."""
-
-    def __init__(self, *modules: nn.Module):
-        super().__init__()
-        self.first = modules[0]
-        self.rest = nn.ModuleList(modules[1:])
-
-    def forward(self, *inputs):
-        x = self.first(*inputs)
-        for module in self.rest:
-            x = module(x)
-        return x
-
-
-def _concat_for(env: EnvBase, in_keys: Sequence[str]) -> tuple[_Concat, int]:
-    spec = env.full_observation_spec_unbatched.clone()
-    spec.update(env.full_action_spec_unbatched)
-    shapes = [spec[k].shape for k in in_keys]
-    return _Concat([len(s) for s in shapes]), sum(int(torch.Size(s).numel()) for s in shapes)
-
-
 def make_sac_agent(
     env: EnvBase,
     hidden_sizes: Sequence[int],
@@ -216,14 +193,7 @@ def make_sac_agent(
     """SAC's actor and Q network for ``env``, initialised on a fake tensordict."""
     actor = make_policy_network(env, hidden_sizes, activation, in_keys)
     qvalue = ValueOperator(
-        _Chain(
-            _concat_for(env, [*in_keys, "action"])[0],
-            MLP(
-                num_cells=list(hidden_sizes),
-                out_features=1,
-                activation_class=activation_class(activation),
-            ),
-        ),
+        mlp_over(env, [*in_keys, "action"], 1, hidden_sizes, activation),
         in_keys=[*in_keys, "action"],
     )
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):

@@ -8,8 +8,8 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl._utils import timeit
 from torchrl.envs import Transform
 
-from torchrl_safe.curriculum.checkpoint import StepArtifacts
-from torchrl_safe.curriculum.factories import log_metrics, make_logger
+from recipes.common.checkpoint import StepArtifacts
+from recipes.common.factories import log_metrics, make_logger
 from torchrl_safe.imitation import DAgger
 
 __all__ = ["make_step_logger", "run_dagger_rounds", "finish_step"]

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from torchrl.envs import EnvBase, TransformedEnv
 
-from torchrl_safe.curriculum.checkpoint import StepArtifacts
-from torchrl_safe.curriculum.factories import make_dynamics_model, make_sac_agent
+from recipes.common.checkpoint import StepArtifacts
+from recipes.common.factories import make_dynamics_model, make_sac_agent
 from torchrl_safe.envs import LearnedModelEnv, get_task, make_constraint
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
 

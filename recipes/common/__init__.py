@@ -1,0 +1,64 @@
+"""What the recipes share: factories, run-directory artifacts, logging, evaluation, the
+on-policy loop of the baselines, and the curriculum-vs-baseline comparison.
+
+None of this is part of the installed package: it knows the recipes' configs and their
+run-directory layouts. The scripts import it as TorchRL's sota-implementations import their
+``utils.py``, after putting the repository root on ``sys.path``.
+"""
+
+from recipes.common.checkpoint import StepArtifacts
+from recipes.common.evaluation import evaluate_policy
+from recipes.common.factories import (
+    log_metrics,
+    make_dynamics_model,
+    make_logger,
+    make_policy_network,
+    make_replay_buffer,
+    make_sac_agent,
+    make_sac_loss,
+    make_sac_optimizer,
+    mlp_over,
+)
+from recipes.common.model_env import load_step1, make_model_env
+from recipes.common.onpolicy import (
+    STEPS_TO_LIMIT_DEFINITION,
+    OnPolicyTracker,
+    load_onpolicy_checkpoint,
+    make_onpolicy_agent,
+    make_onpolicy_env,
+    save_onpolicy_checkpoint,
+    scalar_info,
+    steps_to_limit,
+    total_violations,
+    write_json_atomic,
+)
+from recipes.common.rounds import finish_step, make_step_logger, run_dagger_rounds
+
+__all__ = [
+    "STEPS_TO_LIMIT_DEFINITION",
+    "OnPolicyTracker",
+    "StepArtifacts",
+    "evaluate_policy",
+    "finish_step",
+    "load_onpolicy_checkpoint",
+    "load_step1",
+    "log_metrics",
+    "make_dynamics_model",
+    "make_logger",
+    "make_model_env",
+    "make_onpolicy_agent",
+    "make_onpolicy_env",
+    "make_policy_network",
+    "make_replay_buffer",
+    "make_sac_agent",
+    "make_sac_loss",
+    "make_sac_optimizer",
+    "make_step_logger",
+    "mlp_over",
+    "run_dagger_rounds",
+    "save_onpolicy_checkpoint",
+    "scalar_info",
+    "steps_to_limit",
+    "total_violations",
+    "write_json_atomic",
+]
