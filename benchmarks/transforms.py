@@ -6,10 +6,11 @@ all built once and measured in one run, interleaved over repetitions; the table 
 median steps/s, the ratio to the bare env and the overhead per step, by wall clock and by
 process CPU time (the steadier of the two where other jobs share the cores).
 
-Part 2 passes a batch of imagined states (a TensorDict of shape ``[N]``, default 1000) through
-each transform's step path (``_step(tensordict, next_tensordict)``, what a learned-model env
-runs) and its ``forward`` (what a replay buffer or a planner calls) and gives the median time
-per call. Run by hand:
+Part 2 passes a batch of imagined states through each transform's public ``forward``: on a
+flat TensorDict of shape ``[N]`` (default 1000; what a planner scores) and on a transition
+TensorDict (root and ``"next"``, what a replay buffer samples and batched imagination
+scores), and gives the median time per call. All timings go through public calls only. Run
+by hand:
 
     python benchmarks/transforms.py [--steps 250] [--repeats 25] [--batch 1000]
 """
@@ -113,38 +114,6 @@ def real_steps(steps: int, repeats: int, seed: int) -> None:
     )
 
 
-def in_situ(steps: int, seed: int) -> None:
-    """Time spent inside each transform's ``_step`` during a rollout of the full stack."""
-    constraint = make_constraint("reacher")
-    env = build_env("all three", constraint, seed)
-    spent = {}
-    # the list itself: slicing a Compose builds a new one around clones
-    for transform in env.transform.transforms[-3:]:
-        name = type(transform).__name__
-        inner = transform._step
-
-        def timed(tensordict, next_tensordict, inner=inner, name=name):
-            start = time.perf_counter()
-            out = inner(tensordict, next_tensordict)
-            spent[name] = spent.get(name, 0.0) + time.perf_counter() - start
-            return out
-
-        # an instance attribute shadows the method for this env only
-        transform._step = timed
-    env.rollout(20, break_when_any_done=False)
-    spent.clear()
-    torch.manual_seed(seed)
-    start = time.perf_counter()
-    env.rollout(steps, break_when_any_done=False)
-    total = time.perf_counter() - start
-    env.close()
-    print(f"\nInside the transforms during rollout({steps}) of 'all three' (one run):")
-    for name, seconds in spent.items():
-        print(f"{name + '._step':<32}{1e6 * seconds / steps:>8.1f} us/step")
-    rest = total - sum(spent.values())
-    print(f"{'everything else':<32}{1e6 * rest / steps:>8.1f} us/step")
-
-
 def median_call_us(fn, repeats: int, number: int) -> float:
     fn()  # warm-up
     times = []
@@ -160,39 +129,38 @@ def imagined_states(batch: int, repeats: int, seed: int) -> None:
     constraint = make_constraint("reacher")
     gen = torch.Generator().manual_seed(seed)
     observation = torch.rand(batch, 8, generator=gen) * 0.4 - 0.2
-    root = TensorDict(
-        {"observation": observation, "episode_violations": torch.zeros(batch, dtype=torch.int64)},
+    flat = TensorDict(
+        {"observation": observation + 0.01, "reward": -torch.rand(batch, 1, generator=gen)},
         [batch],
     )
-    next_td = TensorDict(
-        {
-            "observation": observation + 0.01,
-            "goal": torch.zeros(batch, 2),
-            "reward": -torch.rand(batch, 1, generator=gen),
-        },
-        [batch],
-    )
+    transition = TensorDict({"observation": observation, "next": flat.clone()}, [batch])
     distance = ConstraintDistance(constraint)
-    distance._step(root, next_td)  # the other two read the distance this writes
+    # the other two read the distance this writes
+    distance.forward(flat)
+    distance.forward(transition)
     field = PotentialFieldReward(coef=0.01, mode="add")
     counter = ViolationCounter()
     # forward relabels from task_reward once present, so repeated calls do the same work
-    field.forward(next_td.clone())
+    field.forward(flat)
+    field.forward(transition)
     cases = [
-        ("ConstraintDistance._step", lambda: distance._step(root, next_td)),
-        ("ConstraintDistance.forward", lambda: distance.forward(next_td)),
-        ("PotentialFieldReward._step", lambda: field._step(root, next_td.clone(False))),
-        ("PotentialFieldReward.forward", lambda: field.forward(next_td)),
-        ("ViolationCounter._step", lambda: counter._step(root, next_td)),
-        ("ViolationCounter.forward", lambda: counter.forward(next_td)),
-        ("TensorDict.clone(False)", lambda: next_td.clone(False)),
+        ("ConstraintDistance", distance.forward),
+        ("PotentialFieldReward", field.forward),
+        ("ViolationCounter", counter.forward),
     ]
-    print(f"\nImagined states: one call on a TensorDict of shape [{batch}], median of {repeats}")
-    print(f"{'call':<32}{'us/call':>10}{'ns/state':>10}")
-    for name, fn in cases:
-        us = median_call_us(fn, repeats, number=200)
-        print(f"{name:<32}{us:>10.1f}{1000 * us / batch:>10.2f}")
-    print("(PotentialFieldReward._step includes a shallow clone, shown on the last line.)")
+    print(
+        f"\nImagined states: one forward call on {batch} states, median of {repeats}; "
+        f"flat [{batch}] and transition [{batch}] (root + 'next')"
+    )
+    print(f"{'call':<32}{'flat us':>10}{'ns/state':>10}{'trans. us':>11}{'ns/state':>10}")
+    for name, forward in cases:
+        flat_us = median_call_us(lambda f=forward: f(flat), repeats, number=200)
+        trans_us = median_call_us(lambda f=forward: f(transition), repeats, number=200)
+        print(
+            f"{name + '.forward':<32}{flat_us:>10.1f}{1000 * flat_us / batch:>10.2f}"
+            f"{trans_us:>11.1f}{1000 * trans_us / batch:>10.2f}"
+        )
+    print("(ConstraintDistance scores both levels of a transition; the other two only 'next'.)")
 
 
 def main(argv=None) -> None:
@@ -205,7 +173,6 @@ def main(argv=None) -> None:
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, 1 thread")
     real_steps(args.steps, args.repeats, args.seed)
-    in_situ(8 * args.steps, args.seed)
     imagined_states(args.batch, args.repeats, args.seed)
 
 

@@ -29,6 +29,21 @@ from torchrl_safe.transforms import ConstraintDistance
 BATCHES = [(), (2,), (2, 4)]
 
 
+class Keyed:
+    """A plain callable ``td -> distance`` with ``in_keys``: the walls' distance."""
+
+    def __init__(self, in_keys, trailing=False, result=None):
+        self.in_keys = in_keys
+        self.trailing = trailing
+        self.result = result
+
+    def __call__(self, td):
+        if self.result is not None:
+            return self.result
+        distance = WALLS.distance(td)
+        return distance.unsqueeze(-1) if self.trailing else distance
+
+
 def states(batch, seed=0):
     gen = torch.Generator().manual_seed(seed)
     return TensorDict({"observation": 3 * torch.rand(*batch, 2, generator=gen) - 1.5}, batch)
@@ -44,7 +59,7 @@ class TestConstraintDistance:
     @pytest.mark.parametrize("batch", BATCHES)
     @pytest.mark.parametrize("out_key", ["constraint_distance", ("safety", "distance")])
     def test_single_trans_env_check(self, batch, out_key):
-        env = TransformedEnv(make_point_mass(batch), ConstraintDistance(WALLS, out_key))
+        env = TransformedEnv(make_point_mass(batch), ConstraintDistance(WALLS, out_key=out_key))
         check_env_specs(env)
         spec = env.observation_spec[out_key]
         assert spec.shape == torch.Size(batch) and spec.dtype == torch.float32
@@ -122,7 +137,7 @@ class TestConstraintDistance:
 
     @pytest.mark.parametrize("batch", BATCHES)
     def test_transform_compose(self, batch):
-        t = Compose(ConstraintDistance(WALLS, ("safety", "distance")))
+        t = Compose(ConstraintDistance(WALLS, out_key=("safety", "distance")))
         td = t(states(batch))
         torch.testing.assert_close(td["safety", "distance"], WALLS.distance(td))
         next_td = t._step(td, states(batch, seed=2))
@@ -216,8 +231,57 @@ class TestConstraintDistance:
             t(TensorDict({"observation": torch.tensor([0.0, float("nan")])}, []))
 
     def test_bad_constraint(self):
-        with pytest.raises(TypeError, match="Constraint"):
+        with pytest.raises(TypeError, match="Constraint.*callable.*in_keys.*TensorDictModule"):
             ConstraintDistance(lambda td: td["observation"])
+        with pytest.raises(TypeError, match="ConstraintDistance: constraint must be"):
+            ConstraintDistance(WALLS.distance)  # a bound method has no in_keys
+        two = TensorDictModule(lambda x: (x, x), ["observation"], ["a", "b"])
+        with pytest.raises(TypeError, match=r"one entry.*\['a', 'b'\]"):
+            ConstraintDistance(two)
+        with pytest.raises(TypeError, match="in_keys"):
+            ConstraintDistance(Keyed(in_keys=[]))
+        with pytest.raises(TypeError, match="in_keys"):
+            ConstraintDistance(Keyed(in_keys="observation"))
+        with pytest.raises(TypeError, match="out_key"):
+            ConstraintDistance(WALLS, out_key=None)
+        with pytest.raises(TypeError):
+            ConstraintDistance(WALLS, "distance")  # out_key is keyword-only
+        bad = ConstraintDistance(Keyed(in_keys=["observation"], result=[0.0]))
+        with pytest.raises(TypeError, match="must return a tensor"):
+            bad(states((1,)))
+
+    @pytest.mark.parametrize("batch", BATCHES)
+    @pytest.mark.parametrize("trailing", [False, True])
+    def test_callable_with_in_keys(self, batch, trailing):
+        fn = Keyed(in_keys=["observation"], trailing=trailing)
+        env = TransformedEnv(make_point_mass(batch), ConstraintDistance(fn))
+        check_env_specs(env)
+        env.set_seed(0)
+        rollout = env.rollout(4, up_policy)
+        torch.testing.assert_close(
+            rollout["next", "constraint_distance"], WALLS.distance(rollout["next"])
+        )
+        assert env.transform.in_keys == ["observation"]
+
+    @pytest.mark.parametrize("batch", BATCHES)
+    def test_tensordict_module(self, batch):
+        # e.g. a learned distance: a module with in_keys and one out_key
+        net = nn.Linear(2, 1)
+        module = TensorDictModule(net, ["observation"], [("model", "distance")])
+        t = ConstraintDistance(module, out_key=("safety", "distance"))
+        env = TransformedEnv(make_point_mass(batch), t)
+        check_env_specs(env)
+        rollout = env.rollout(3, up_policy)
+        nxt = rollout["next"]
+        with torch.no_grad():
+            expected = net(nxt["observation"]).squeeze(-1)
+        torch.testing.assert_close(nxt["safety", "distance"], expected)
+        assert nxt["safety", "distance"].shape == (*batch, 3)
+        # the module's own out-key is not left in the data; its parameters are the transform's
+        assert ("model", "distance") not in nxt.keys(True)
+        assert set(t.state_dict()) == {"constraint.module.weight", "constraint.module.bias"}
+        with pytest.raises(KeyError, match="ConstraintDistance.*observation"):
+            t(TensorDict({"x": torch.zeros(2)}, [2]))
 
     def test_float64_states_give_float32(self):
         td = ConstraintDistance(WALLS)(states((3,)).double())
@@ -235,5 +299,5 @@ class TestConstraintDistance:
         meta = copy.deepcopy(twin).to("meta")
         assert meta(states((2,)).to("meta"))["constraint_distance"].device.type == "meta"
         assert t.state_dict() == {}
-        revived = pickle.loads(pickle.dumps(ConstraintDistance(WALLS, ("a", "b"))))
+        revived = pickle.loads(pickle.dumps(ConstraintDistance(WALLS, out_key=("a", "b"))))
         torch.testing.assert_close(revived(states((2,)))["a", "b"], WALLS.distance(states((2,))))

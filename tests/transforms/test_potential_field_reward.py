@@ -26,7 +26,7 @@ NESTED = ("safety", "distance")
 def pipeline(**kwargs) -> Compose:
     """The distance, then the field (on the point mass' walls)."""
     in_key = kwargs.get("in_key", "constraint_distance")
-    return Compose(ConstraintDistance(WALLS, in_key), PotentialFieldReward(0.1, **kwargs))
+    return Compose(ConstraintDistance(WALLS, out_key=in_key), PotentialFieldReward(0.1, **kwargs))
 
 
 def expected_field(x, coef, power=2.0, eps=1e-3):
@@ -47,11 +47,37 @@ def transition(batch, distance_shape_extra=(), seed=0):
 class TestPotentialFieldReward:
     @pytest.mark.parametrize("batch", BATCHES)
     @pytest.mark.parametrize("mode", ["replace", "add"])
-    def test_single_trans_env_check(self, batch, mode):
-        env = TransformedEnv(make_point_mass(batch), pipeline(mode=mode))
+    @pytest.mark.parametrize("reward_spec", [False, True])
+    def test_single_trans_env_check(self, batch, mode, reward_spec):
+        env = TransformedEnv(make_point_mass(batch), pipeline(mode=mode, reward_spec=reward_spec))
         check_env_specs(env)
-        for key in ("reward", "task_reward", "safety_reward"):
-            assert env.full_reward_spec[key].shape == (*batch, 1)
+        logged = env.full_reward_spec if reward_spec else env.full_observation_spec
+        for key in ("task_reward", "safety_reward"):
+            assert logged[key].shape == (*batch, 1)
+        assert env.full_reward_spec["reward"].shape == (*batch, 1)
+        if reward_spec:
+            assert env.reward_keys == ["reward", "safety_reward", "task_reward"]
+        else:
+            assert env.reward_keys == ["reward"]
+            assert "task_reward" not in env.full_reward_spec.keys()
+
+    def test_reward_key_with_the_field_on_the_env(self):
+        # the default keeps "reward" the env's only reward key, as TorchRL's losses expect
+        env = TransformedEnv(make_point_mass((2,)), PotentialFieldReward(0.1))
+        assert env.reward_key == "reward"
+        assert TransformedEnv(make_point_mass(), pipeline(mode="add")).reward_key == "reward"
+        # with the logging entries in the reward spec, TorchRL cannot pick one
+        listed = TransformedEnv(make_point_mass(), pipeline(reward_spec=True))
+        with pytest.raises(KeyError):
+            _ = listed.reward_key
+
+    def test_options_are_keyword_only(self):
+        with pytest.raises(TypeError):
+            PotentialFieldReward(0.1, 2)
+        with pytest.raises(TypeError, match="in_key"):
+            PotentialFieldReward(0.1, in_key=None)
+        with pytest.raises(TypeError, match="reward_spec"):
+            PotentialFieldReward(0.1, reward_spec=1)
 
     def test_single_trans_env_check_reacher(self):
         env = make_env("reacher", seed=0)
@@ -154,8 +180,13 @@ class TestPotentialFieldReward:
     def test_transform_env(self):
         bare = make_point_mass((2, 4))
         env = TransformedEnv(make_point_mass((2, 4)), pipeline())
-        # reset writes no reward entry; the field is a function of the next state only
-        assert "safety_reward" not in env.reset().keys()
+        # the logging entries are observations: a reset writes zeros (no step taken)
+        reset = env.reset()
+        for key in ("task_reward", "safety_reward"):
+            torch.testing.assert_close(reset[key], torch.zeros(2, 4, 1))
+        # in the reward spec they belong to steps only
+        listed = TransformedEnv(make_point_mass((2, 4)), pipeline(reward_spec=True))
+        assert "safety_reward" not in listed.reset().keys()
         results = []
         for e in (bare, env):
             e.set_seed(0)
@@ -170,6 +201,38 @@ class TestPotentialFieldReward:
         # every violating state gets the floor -coef * eps**-power
         violated = nxt["reward"][nxt["constraint_distance"] <= 0]
         torch.testing.assert_close(violated, torch.full_like(violated, -0.1 * 1e-3**-2))
+        # TorchRL carries the last step's entries to the root, as for any observation
+        torch.testing.assert_close(
+            shaped["safety_reward"][..., 1:, :], nxt["safety_reward"][..., :-1, :]
+        )
+        assert (shaped["safety_reward"][..., 0, :] == 0).all()
+
+    def test_partial_reset(self):
+        env = TransformedEnv(make_point_mass((2, 4)), pipeline(mode="add"))
+        env.set_seed(0)
+        last = env.rollout(3, up_policy)[..., -1]["next"].clone()
+        before = last["safety_reward"].clone()
+        assert (before != 0).all()
+        mask = torch.tensor([[True, False, True, False], [False, False, True, True]])
+        last["_reset"] = mask.unsqueeze(-1)
+        reset = env.reset(last)
+        for key in ("safety_reward", "task_reward"):
+            torch.testing.assert_close(reset[key], torch.where(mask.unsqueeze(-1), 0.0, last[key]))
+
+    def test_native_autoreset_hook(self):
+        # envs that reset inside step hand the live tensordict with a _reset mask to the hook
+        t = PotentialFieldReward(0.1)
+        td = TensorDict(
+            {
+                "task_reward": torch.tensor([[1.0], [2.0], [3.0]]),
+                "safety_reward": torch.tensor([[-1.0], [-2.0], [-3.0]]),
+                "_reset": torch.tensor([[True], [False], [True]]),
+            },
+            [3],
+        )
+        out = t._reset_on_native_autoreset(td, td)
+        torch.testing.assert_close(out["task_reward"], torch.tensor([[0.0], [2.0], [0.0]]))
+        torch.testing.assert_close(out["safety_reward"], torch.tensor([[0.0], [-2.0], [0.0]]))
 
     def test_transform_env_reacher(self):
         results = []
@@ -190,7 +253,8 @@ class TestPotentialFieldReward:
         )
 
     def test_reward_sum_after(self):
-        env = TransformedEnv(make_point_mass((2,)), pipeline(mode="add"))
+        # RewardSum sums reward-spec entries: the logging entries go there with reward_spec
+        env = TransformedEnv(make_point_mass((2,)), pipeline(mode="add", reward_spec=True))
         env.append_transform(RewardSum())
         check_env_specs(env)
         td = env.rollout(4, up_policy, break_when_any_done=False)
@@ -238,7 +302,7 @@ class TestPotentialFieldReward:
     # -- beyond the contract ---------------------------------------------------------------
     def test_nested_keys(self):
         t = Compose(
-            ConstraintDistance(WALLS, NESTED),
+            ConstraintDistance(WALLS, out_key=NESTED),
             PotentialFieldReward(
                 0.1, in_key=NESTED, mode="add", safety_reward_key=("safety", "reward")
             ),
@@ -248,7 +312,8 @@ class TestPotentialFieldReward:
         td = env.rollout(3, up_policy)
         nxt = td["next"]
         torch.testing.assert_close(nxt["reward"], nxt["task_reward"] + nxt["safety", "reward"])
-        assert ("safety", "reward") in env.reward_keys
+        assert ("safety", "reward") in env.full_observation_spec.keys(True)
+        assert env.reward_keys == ["reward"]
 
     def test_imagined_states(self):
         # a batch of N imagined next states through a model-like (unlocked) env

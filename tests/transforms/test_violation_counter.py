@@ -28,7 +28,7 @@ OUT_KEYS = ("violation", "episode_violations", "total_violations")
 def pipeline(**kwargs) -> Compose:
     """The distance, then the counter (on the point mass' walls)."""
     in_key = kwargs.get("in_key", "constraint_distance")
-    return Compose(ConstraintDistance(WALLS, in_key), ViolationCounter(**kwargs))
+    return Compose(ConstraintDistance(WALLS, out_key=in_key), ViolationCounter(**kwargs))
 
 
 def expected_counts(rollout: TensorDict):
@@ -251,7 +251,7 @@ class TestViolationCounter:
     def test_cost_key_safety_gymnasium_layout(self):
         # SafetyGymnasiumWrapper writes cost as float64, one value per env, 0 on reset
         env = TransformedEnv(
-            make_point_mass((2,), cost_dtype=torch.float64), ViolationCounter(cost_key="cost")
+            make_point_mass((2,), cost_dtype=torch.float64), ViolationCounter.from_cost("cost")
         )
         check_env_specs(env)
         env.set_seed(0)
@@ -262,7 +262,7 @@ class TestViolationCounter:
             rollout["next", "total_violations"][:, -1],
             (rollout["next", "cost"] > 0).sum(-1),
         )
-        by_cost = TransformedEnv(make_point_mass((2,)), ViolationCounter(cost_key="cost"))
+        by_cost = TransformedEnv(make_point_mass((2,)), ViolationCounter.from_cost("cost"))
         by_distance = TransformedEnv(make_point_mass((2,)), pipeline())
         counts = []
         for e in (by_cost, by_distance):
@@ -271,11 +271,69 @@ class TestViolationCounter:
         torch.testing.assert_close(counts[0], counts[1])
 
     def test_cost_with_trailing_one(self):
-        t = ViolationCounter(cost_key="cost")
+        t = ViolationCounter.from_cost("cost")
         out = t._step(
             TensorDict({}, [3]), TensorDict({"cost": torch.tensor([[0.0], [1.0], [0.5]])}, [3])
         )
         torch.testing.assert_close(out["violation"], torch.tensor([False, True, True]))
+
+    def test_cost_threshold(self):
+        # regression: the cost mode ignored threshold (any positive cost was a violation)
+        t = ViolationCounter.from_cost("cost", threshold=0.5)
+        env = TransformedEnv(make_point_mass((3,)), t)
+        check_env_specs(env)
+        cost = torch.tensor([0.0, 0.5, 0.7])
+        out = t(TensorDict({"cost": cost}, [3]))
+        torch.testing.assert_close(out["violation"], torch.tensor([False, False, True]))
+        assert ViolationCounter.from_cost("cost").threshold == 0.0
+
+    @pytest.mark.parametrize("batch", [(), (3,)])
+    def test_nan_cost_raises(self, batch):
+        # regression: a NaN cost was counted as no violation (NaN > 0 is False)
+        cost = torch.full(batch, float("nan"), dtype=torch.float64)
+        counter = ViolationCounter.from_cost("cost")
+        with pytest.raises(ValueError, match="ViolationCounter found a NaN in 'cost'"):
+            counter(TensorDict({"cost": cost}, batch))
+        env = TransformedEnv(make_point_mass(batch), ViolationCounter.from_cost("cost"))
+        td = env.reset()
+        td["action"] = torch.zeros(*batch, 2)
+        td = env.step(td)
+        td["next", "cost"] = cost.float()
+        with pytest.raises(ValueError, match="NaN"):
+            env.transform.forward(td)
+        # integer and bool costs cannot be NaN and are read as they are
+        ints = counter(TensorDict({"cost": torch.tensor([0, 2])}, [2]))
+        torch.testing.assert_close(ints["violation"], torch.tensor([False, True]))
+
+    @pytest.mark.parametrize("make", [ViolationCounter, ViolationCounter.from_cost])
+    def test_bad_keys(self, make):
+        # regression: in_key=None gave a tensordict-internal error
+        arg = "in_key" if make is ViolationCounter else "cost_key"
+        for bad in (None, 3, ("safety", 3), "", ()):
+            with pytest.raises(TypeError, match=f"ViolationCounter: {arg} must be a key"):
+                make(bad)
+        with pytest.raises(TypeError, match="violation_key"):
+            make(violation_key=None)
+        with pytest.raises(TypeError):
+            make("constraint_distance", 0.5)  # options are keyword-only
+
+    def test_cost_key_keyword_removed(self):
+        with pytest.raises(TypeError, match="cost_key"):
+            ViolationCounter(cost_key="cost")
+
+    def test_repr(self):
+        assert repr(ViolationCounter(threshold=0.1)) == (
+            "ViolationCounter(in_key='constraint_distance', threshold=0.1, "
+            "terminate_on_violation=False)"
+        )
+        counter = ViolationCounter.from_cost(("safety", "cost"), terminate_on_violation=True)
+        assert repr(counter) == (
+            "ViolationCounter.from_cost(('safety', 'cost'), threshold=0.0, "
+            "terminate_on_violation=True)"
+        )
+        clone = counter.clone()
+        assert clone.use_cost and repr(clone) == repr(counter)
+        assert repr(pickle.loads(pickle.dumps(counter))) == repr(counter)
 
     def test_nested_keys(self):
         t = pipeline(
@@ -386,7 +444,7 @@ class TestViolationCounter:
         with pytest.raises(KeyError, match=r"ViolationCounter.*\('safety', 'distance'\)"):
             ViolationCounter(in_key=NESTED)._step(TensorDict(), TensorDict({"x": torch.zeros(())}))
         with pytest.raises(KeyError, match="ViolationCounter reads the key .*cost"):
-            ViolationCounter(cost_key="cost")(TensorDict({"x": torch.zeros(())}))
+            ViolationCounter.from_cost("cost")(TensorDict({"x": torch.zeros(())}))
         with pytest.raises(ValueError, match="NaN"):
             ViolationCounter()._step(
                 TensorDict({}, [2]),

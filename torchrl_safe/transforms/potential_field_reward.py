@@ -11,12 +11,16 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_safe.transforms._utils import (
+    boolean,
     check_not_nan,
-    finite_number,
     missing_key,
+    nested_key,
+    non_negative_number,
+    parent_reset_keys,
     per_element,
     positive_number,
     read,
+    reset_mask,
 )
 
 __all__ = ["PotentialFieldReward"]
@@ -58,28 +62,40 @@ class PotentialFieldReward(Transform):
         r = r_\\text{task} + w \\, R_\\text{safe}(s').
 
     In both modes the env's own reward is kept as ``task_reward`` and the field as
-    ``safety_reward`` (unweighted), next to ``reward`` and of its shape (``[*B, 1]``). Both
-    are added to the **reward spec** (so they appear in ``"next"`` only, like ``reward``, and
-    a :class:`~torchrl.envs.RewardSum` placed after this transform sums them too); ``reward``'s
-    spec becomes ``Unbounded`` as the field leaves any bounds the task reward had. Because the
-    env then has three reward keys, name ``"reward"`` explicitly where TorchRL asks for one
-    (``env.reward_key`` raises with several).
+    ``safety_reward`` (unweighted), next to ``reward`` and of its shape (``[*B, 1]``), for
+    logging. Where they go in the specs is chosen by ``reward_spec``, as in TorchRL's
+    :class:`~torchrl.envs.RewardSum`:
+
+    * ``reward_spec=False`` (default): they are **observations**, so ``reward`` stays the env's
+      only reward key and ``env.reward_key`` keeps working. Like ``RewardSum``'s episode
+      entries, an observation needs a value at reset: a reset writes zeros (no step taken yet)
+      for the elements it resets, and after each step TorchRL carries the last values to the
+      root, next to the next observation.
+    * ``reward_spec=True``: they join ``reward`` in the **reward spec**, appear in ``"next"``
+      only and a ``RewardSum`` placed after this transform can sum them per episode; the env
+      then has three reward keys, so ``env.reward_key`` raises (name ``"reward"`` where TorchRL
+      asks for one).
+
+    Either way ``reward``'s spec becomes ``Unbounded``, as the field leaves any bounds the task
+    reward had.
 
     Args:
         coef (float): :math:`c > 0`, the strength of the field.
+
+    Keyword Args:
         power (float): :math:`p > 0`. Default 2, as in the thesis.
         eps (float): :math:`\\varepsilon > 0`, the clamp of the distance. Default ``1e-3``.
-        in_key (NestedKey): the signed distance, shape ``[*B]`` or ``[*B, 1]``, as written by
-            :class:`~torchrl_safe.transforms.ConstraintDistance` or the env.
-            Default ``"constraint_distance"``.
         mode (str): ``"replace"`` (default) or ``"add"``.
         weight (float): :math:`w \\ge 0`, the weight of the field in ``mode="add"``.
             Default 1; must stay 1 with ``mode="replace"``.
-
-    Keyword Args:
+        in_key (NestedKey): the signed distance, shape ``[*B]`` or ``[*B, 1]``, as written by
+            :class:`~torchrl_safe.transforms.ConstraintDistance` or the env.
+            Default ``"constraint_distance"``.
         reward_key (NestedKey): the env reward. Default ``"reward"``.
         task_reward_key (NestedKey): where the env's reward is kept. Default ``"task_reward"``.
         safety_reward_key (NestedKey): where the field is written. Default ``"safety_reward"``.
+        reward_spec (bool): register ``task_reward`` and ``safety_reward`` in the reward spec
+            (``True``) or in the observation spec (``False``, default); see above.
 
     Outside an env (``forward``: a replay buffer, a module, a batch of imagined states), the
     transform works on the ``"next"`` sub-tensordict if there is one (a transition's reward
@@ -88,43 +104,50 @@ class PotentialFieldReward(Transform):
     with another ``coef``) does not add the field twice.
 
     Bad input: ``coef``, ``power`` or ``eps`` not > 0, an unknown ``mode`` or a negative
-    ``weight`` raise a ``ValueError``; a missing ``in_key`` or reward a ``KeyError`` naming
-    the key and the transform; a NaN distance a ``ValueError`` (never a NaN reward).
+    ``weight`` raise a ``ValueError``, a key that is not a string or tuple of strings a
+    ``TypeError``; a missing ``in_key`` or reward a ``KeyError`` naming the key and the
+    transform; a NaN distance a ``ValueError`` (never a NaN reward).
 
     Examples:
         >>> import torch
-        >>> from tensordict import TensorDict
-        >>> t = PotentialFieldReward(coef=0.01)
-        >>> td = TensorDict(
-        ...     {
-        ...         "constraint_distance": torch.tensor([1.0, 0.1, -0.2]),
-        ...         "reward": torch.tensor([[-1.0], [-1.0], [-1.0]]),
-        ...     },
-        ...     [3],
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs import Compose, PendulumEnv, TransformedEnv
+        >>> from torchrl_safe.transforms import ConstraintDistance
+        >>> # the unsafe set of this example: the pendulum more than 2 rad from upright
+        >>> distance = TensorDictModule(lambda th: 2.0 - th.abs(), ["th"], ["distance"])
+        >>> env = TransformedEnv(
+        ...     PendulumEnv(),
+        ...     Compose(ConstraintDistance(distance), PotentialFieldReward(0.01, mode="add")),
         ... )
-        >>> t(td)["reward"].squeeze(-1)
+        >>> env.reward_key
+        'reward'
+        >>> _ = env.set_seed(0)
+        >>> step = env.rollout(5)["next"]
+        >>> step["reward"].shape, step["task_reward"].shape, step["safety_reward"].shape
+        (torch.Size([5, 1]), torch.Size([5, 1]), torch.Size([5, 1]))
+        >>> torch.allclose(step["reward"], step["task_reward"] + step["safety_reward"])
+        True
+        >>> field = PotentialFieldReward(0.01).field
+        >>> field(torch.tensor([1.0, 0.1, -0.2]))
         tensor([-1.0000e-02, -1.0000e+00, -1.0000e+04])
-        >>> td["task_reward"].squeeze(-1)
-        tensor([-1., -1., -1.])
-        >>> add = PotentialFieldReward(coef=0.01, mode="add", weight=0.5)
-        >>> add(td)["reward"].squeeze(-1)
-        tensor([-1.0050e+00, -1.5000e+00, -5.0010e+03])
     """
 
     invertible = False
+    pointwise_in_time = True  # forward on [*B, k] transitions = its steps (batched imagination)
 
     def __init__(
         self,
         coef: float,
+        *,
         power: float = 2,
         eps: float = 1e-3,
-        in_key: NestedKey = "constraint_distance",
         mode: str = "replace",
         weight: float = 1.0,
-        *,
+        in_key: NestedKey = "constraint_distance",
         reward_key: NestedKey = "reward",
         task_reward_key: NestedKey = "task_reward",
         safety_reward_key: NestedKey = "safety_reward",
+        reward_spec: bool = False,
     ):
         name = type(self).__name__
         self.coef = positive_number("coef", coef, name)
@@ -133,9 +156,7 @@ class PotentialFieldReward(Transform):
         if mode not in MODES:
             raise ValueError(f"{name}: mode must be one of {MODES}, got {mode!r}.")
         self.mode = mode
-        self.weight = finite_number("weight", weight, name)
-        if self.weight < 0:
-            raise ValueError(f"{name}: weight must be >= 0, got {weight!r}.")
+        self.weight = non_negative_number("weight", weight, name)
         if mode == "replace" and self.weight != 1.0:
             raise ValueError(
                 f"{name}: weight={weight!r} has no effect with mode='replace'; use mode='add' "
@@ -147,8 +168,17 @@ class PotentialFieldReward(Transform):
                 f"{name}: coef * eps ** -power = {floor!r} overflows float32; choose a larger "
                 f"eps or a smaller power or coef."
             )
+        self.reward_spec = boolean("reward_spec", reward_spec, name)
+        keys = {
+            "in_key": in_key,
+            "reward_key": reward_key,
+            "task_reward_key": task_reward_key,
+            "safety_reward_key": safety_reward_key,
+        }
+        keys = {arg: nested_key(arg, key, name) for arg, key in keys.items()}
         super().__init__(
-            in_keys=[in_key, reward_key], out_keys=[reward_key, task_reward_key, safety_reward_key]
+            in_keys=[keys["in_key"], keys["reward_key"]],
+            out_keys=[keys["reward_key"], keys["task_reward_key"], keys["safety_reward_key"]],
         )
         # plain attributes: read on every step, faster than the key properties
         self._in_key, self._reward_key = self.in_keys
@@ -195,6 +225,53 @@ class PotentialFieldReward(Transform):
             return next_tensordict
         return self._write(next_tensordict, self._reward_key)
 
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if self.reward_spec:
+            # reward entries belong to steps only: a reset writes none
+            return tensordict_reset
+        # observations need a value at reset: zeros, as no step was taken (TorchRL merges them
+        # into the reset elements only, keeping the others' last values)
+        zeros = self._zeros(tensordict_reset)
+        tensordict_reset.set(self._task_key, zeros)
+        tensordict_reset.set(self._safety_key, zeros.clone())
+        return tensordict_reset
+
+    def _reset_on_native_autoreset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        if self.reward_spec:
+            return tensordict_reset
+        # an env that resets itself inside step hands the live tensordict with the _reset
+        # mask: zero the reset elements, keep the others' values
+        batch_size = tensordict_reset.batch_size
+        mask = reset_mask(tensordict, parent_reset_keys(self), batch_size)
+        for key in (self._task_key, self._safety_key):
+            value = tensordict_reset.get(key, None)
+            if value is None or mask is None:
+                tensordict_reset.set(key, self._zeros(tensordict_reset))
+            else:
+                # the mask is [*B]; the entries carry the reward's trailing dims
+                trailing = [1] * (value.ndim - len(batch_size))
+                mask_b = mask.to(value.device).reshape(*batch_size, *trailing)
+                tensordict_reset.set(key, value.masked_fill(mask_b, 0))
+        return tensordict_reset
+
+    def _zeros(self, tensordict_reset: TensorDictBase) -> torch.Tensor:
+        """Zeros shaped like the env reward for the reset's batch (which may be the env's or,
+        on a learned-model env, a batch of start states)."""
+        parent = self.parent
+        spec = None if parent is None else parent.full_reward_spec.get(self._reward_key, None)
+        if spec is None:
+            tail, dtype = (1,), torch.float32
+        else:
+            tail, dtype = spec.shape[len(parent.batch_size) :], spec.dtype
+        device = tensordict_reset.device
+        if device is None and spec is not None:
+            device = spec.device
+        return torch.zeros((*tensordict_reset.batch_size, *tail), dtype=dtype, device=device)
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Applies the field to ``"next"`` if present, else to the root (see the class doc)."""
         target = tensordict.get("next", None)
@@ -205,22 +282,42 @@ class PotentialFieldReward(Transform):
         return tensordict
 
     # -- specs -----------------------------------------------------------------------------
-    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+    def _env_reward_spec(self, reward_spec: Composite):
         if self._reward_key not in reward_spec.keys(True):
             raise KeyError(
                 f"{type(self).__name__} writes the reward {self._reward_key!r}, which the env's "
                 f"reward spec lacks; its keys are {list(reward_spec.keys(True, True))}."
             )
-        task_spec = reward_spec[self._reward_key]
+        return reward_spec[self._reward_key]
+
+    def transform_reward_spec(self, reward_spec: Composite) -> Composite:
+        task_spec = self._env_reward_spec(reward_spec)
         like = {"shape": task_spec.shape, "dtype": task_spec.dtype, "device": task_spec.device}
-        reward_spec[self._task_key] = task_spec.clone()
-        reward_spec[self._safety_key] = Unbounded(**like)
+        if self.reward_spec:
+            reward_spec[self._task_key] = task_spec.clone()
+            reward_spec[self._safety_key] = Unbounded(**like)
         # the field takes the reward outside any bounds the task reward may have had
         reward_spec[self._reward_key] = Unbounded(**like)
         return reward_spec
 
+    def transform_output_spec(self, output_spec: Composite) -> Composite:
+        if not self.reward_spec:
+            # the logging entries are observations here; they are added before Transform's
+            # own method runs, as it checks that every out_key is in the specs (on a clone:
+            # the spec handed in may be the parent env's cached one)
+            output_spec = output_spec.clone()
+            task_spec = self._env_reward_spec(output_spec["full_reward_spec"])
+            like = {"shape": task_spec.shape, "dtype": task_spec.dtype, "device": task_spec.device}
+            observation_spec = output_spec["full_observation_spec"]
+            # Unbounded, not a copy of the task reward's spec: the zeros a reset writes may lie
+            # outside the bounds a task reward has
+            observation_spec[self._task_key] = Unbounded(**like)
+            observation_spec[self._safety_key] = Unbounded(**like)
+        return super().transform_output_spec(output_spec)
+
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(coef={self.coef}, power={self.power}, eps={self.eps}, "
-            f"in_key={self._in_key!r}, mode={self.mode!r}, weight={self.weight})"
+            f"mode={self.mode!r}, weight={self.weight}, in_key={self._in_key!r}, "
+            f"reward_spec={self.reward_spec})"
         )

@@ -11,8 +11,11 @@ from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
 from torchrl_safe.transforms._utils import (
+    boolean,
     check_not_nan,
     finite_number,
+    nested_key,
+    parent_reset_keys,
     per_element,
     read,
     reset_mask,
@@ -21,18 +24,21 @@ from torchrl_safe.transforms._utils import (
 __all__ = ["ViolationCounter"]
 
 _INT64_MAX = torch.iinfo(torch.int64).max
+_COST_HINT = "a cost must be a number (a NaN is neither safe nor unsafe)"
 
 
 class ViolationCounter(Transform):
     """Flags constraint violations and counts them per episode and over the transform's life.
 
     A step violates the constraint when its next state's signed distance :math:`x` (read from
-    ``in_key``) is at most ``threshold`` or, with ``cost_key`` given, when its cost is
-    positive (the form Safety-Gymnasium and TorchRL's ``SafetyGymnasiumWrapper`` report):
+    ``in_key``) is at most the ``threshold`` :math:`\\tau` or, for a counter built with
+    :meth:`from_cost`, when its cost exceeds the threshold (the form Safety-Gymnasium and
+    TorchRL's ``SafetyGymnasiumWrapper`` report):
 
     .. math::
 
-        v_t = [\\,x_{t+1} \\le \\tau\\,] \\;\\text{or}\\; v_t = [\\,\\text{cost}_t > 0\\,],
+        v_t = [\\,x_{t+1} \\le \\tau\\,] \\;\\text{or}\\;
+        v_t = [\\,\\text{cost}_t > \\tau\\,],
         \\qquad E_t = \\sum_{k \\le t \\text{ in the episode}} v_k, \\qquad
         T_t = \\sum_{k \\le t} v_k .
 
@@ -62,15 +68,12 @@ class ViolationCounter(Transform):
 
     Args:
         in_key (NestedKey): the signed distance, ``[*B]`` or ``[*B, 1]``.
-            Default ``"constraint_distance"``.
-        cost_key (NestedKey, optional): if given, violations are read from this cost entry
-            (``[*B]`` or ``[*B, 1]``, any dtype; violated where ``> 0``) and ``in_key`` and
-            ``threshold`` are not used. Default ``None``.
+            Default ``"constraint_distance"``. (For a cost, use :meth:`from_cost`.)
+
+    Keyword Args:
         threshold (float): :math:`\\tau`, a distance at or below which the step counts as a
             violation. Default 0, the constraint's own boundary.
         terminate_on_violation (bool): end the episode on a violation. Default ``False``.
-
-    Keyword Args:
         violation_key, episode_violations_key, total_violations_key (NestedKey): where the
             three entries are written. Defaults ``"violation"``, ``"episode_violations"``,
             ``"total_violations"``.
@@ -81,23 +84,35 @@ class ViolationCounter(Transform):
     :meth:`clone` gives the same configuration with a fresh, unsized total (a clone is meant
     for another env); ``copy.deepcopy``, pickling and ``state_dict`` keep the total.
 
-    Bad input: a missing key raises a ``KeyError`` naming it and the transform, a NaN
-    distance a ``ValueError``, a step whose batch shape differs from the total's a
-    ``RuntimeError`` (call :meth:`reset_total` first), except on an env that is not
-    batch-locked (a learned-model env), where a new batch of imagined states starts its own
-    total from zero.
+    Bad input: a key that is not a string or tuple of strings (``in_key=None``, say) raises a
+    ``TypeError`` naming the argument, a non-finite ``threshold`` a ``ValueError``; a missing
+    key raises a ``KeyError`` naming it and the transform, a NaN distance or cost a
+    ``ValueError``, a step whose batch shape differs from the total's a ``RuntimeError``
+    (call :meth:`reset_total` first), except on an env that is not batch-locked (a
+    learned-model env), where a new batch of imagined states starts its own total from zero.
 
     Examples:
         >>> import torch
-        >>> from tensordict import TensorDict
-        >>> t = ViolationCounter()
-        >>> td = TensorDict({"episode_violations": torch.tensor([0, 2])}, [2])
-        >>> next_td = TensorDict({"constraint_distance": torch.tensor([0.3, -0.1])}, [2])
-        >>> next_td = t._step(td, next_td)
-        >>> next_td["violation"], next_td["episode_violations"], next_td["total_violations"]
-        (tensor([False,  True]), tensor([0, 3]), tensor([0, 1]))
-        >>> t.state_dict()["total_violations"]
-        tensor([0, 1])
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs import Compose, PendulumEnv, TransformedEnv
+        >>> from torchrl_safe.transforms import ConstraintDistance
+        >>> # the unsafe set of this example: the pendulum more than 2 rad from upright
+        >>> upright = TensorDictModule(lambda th: 2.0 - th.abs(), ["th"], ["distance"])
+        >>> env = TransformedEnv(
+        ...     PendulumEnv(), Compose(ConstraintDistance(upright), ViolationCounter())
+        ... )
+        >>> _ = env.set_seed(0)
+        >>> step = env.rollout(10)["next"]
+        >>> torch.equal(step["violation"], step["constraint_distance"] <= 0)
+        True
+        >>> torch.equal(step["total_violations"], step["violation"].cumsum(0))
+        True
+        >>> counter = env.transform[1]
+        >>> torch.equal(counter.state_dict()["total_violations"], step["total_violations"][-1])
+        True
+        >>> # Safety-Gymnasium style: a violation is a positive cost
+        >>> ViolationCounter.from_cost("cost")
+        ViolationCounter.from_cost('cost', threshold=0.0, terminate_on_violation=False)
     """
 
     invertible = False
@@ -105,25 +120,93 @@ class ViolationCounter(Transform):
     def __init__(
         self,
         in_key: NestedKey = "constraint_distance",
-        cost_key: NestedKey | None = None,
+        *,
         threshold: float = 0.0,
         terminate_on_violation: bool = False,
-        *,
         violation_key: NestedKey = "violation",
         episode_violations_key: NestedKey = "episode_violations",
         total_violations_key: NestedKey = "total_violations",
     ):
+        self._init(
+            "in_key",
+            in_key,
+            use_cost=False,
+            threshold=threshold,
+            terminate_on_violation=terminate_on_violation,
+            violation_key=violation_key,
+            episode_violations_key=episode_violations_key,
+            total_violations_key=total_violations_key,
+        )
+
+    @classmethod
+    def from_cost(
+        cls,
+        cost_key: NestedKey = "cost",
+        *,
+        threshold: float = 0.0,
+        terminate_on_violation: bool = False,
+        violation_key: NestedKey = "violation",
+        episode_violations_key: NestedKey = "episode_violations",
+        total_violations_key: NestedKey = "total_violations",
+    ) -> ViolationCounter:
+        """A counter that reads violations from a per-step cost: ``cost > threshold``.
+
+        Args:
+            cost_key (NestedKey): the cost entry, ``[*B]`` or ``[*B, 1]``, any dtype (the
+                float64 scalars of Safety-Gymnasium work as they are). Default ``"cost"``.
+
+        Keyword Args:
+            threshold (float): :math:`\\tau`, a cost above which the step is a violation.
+                Default 0: any positive cost.
+            terminate_on_violation, violation_key, episode_violations_key,
+                total_violations_key: as in the class.
+
+        A NaN cost raises a ``ValueError``: it is neither safe nor unsafe.
+
+        Examples:
+            >>> counter = ViolationCounter.from_cost("cost", threshold=0.5)
+            >>> counter.in_keys, counter.use_cost
+            (['cost'], True)
+        """
+        counter = cls.__new__(cls)
+        counter._init(
+            "cost_key",
+            cost_key,
+            use_cost=True,
+            threshold=threshold,
+            terminate_on_violation=terminate_on_violation,
+            violation_key=violation_key,
+            episode_violations_key=episode_violations_key,
+            total_violations_key=total_violations_key,
+        )
+        return counter
+
+    def _init(
+        self,
+        source_arg: str,
+        source_key: NestedKey,
+        *,
+        use_cost: bool,
+        threshold: float,
+        terminate_on_violation: bool,
+        violation_key: NestedKey,
+        episode_violations_key: NestedKey,
+        total_violations_key: NestedKey,
+    ) -> None:
+        # the one construction path of both modes; source_arg names the key in errors
         name = type(self).__name__
         self.threshold = finite_number("threshold", threshold, name)
-        if not isinstance(terminate_on_violation, bool):
-            raise TypeError(
-                f"{name}: terminate_on_violation must be a bool, got {terminate_on_violation!r}."
-            )
-        self.terminate_on_violation = terminate_on_violation
-        self.use_cost = cost_key is not None
-        super().__init__(
-            in_keys=[cost_key if self.use_cost else in_key],
-            out_keys=[violation_key, episode_violations_key, total_violations_key],
+        self.terminate_on_violation = boolean(
+            "terminate_on_violation", terminate_on_violation, name
+        )
+        self.use_cost = use_cost
+        out_keys = [
+            nested_key("violation_key", violation_key, name),
+            nested_key("episode_violations_key", episode_violations_key, name),
+            nested_key("total_violations_key", total_violations_key, name),
+        ]
+        Transform.__init__(
+            self, in_keys=[nested_key(source_arg, source_key, name)], out_keys=out_keys
         )
         self._in_key = self.in_keys[0]
         self._violation_key, self._episode_key, self._total_key = self.out_keys
@@ -173,7 +256,8 @@ class ViolationCounter(Transform):
     def _violation(self, td: TensorDictBase) -> torch.Tensor:
         value = per_element(read(td, self._in_key, self), td.batch_size, self._in_key, self)
         if self.use_cost:
-            return value > 0
+            check_not_nan(value, repr(self._in_key), self, hint=_COST_HINT)
+            return value > self.threshold
         check_not_nan(value, repr(self._in_key), self)
         return value <= self.threshold
 
@@ -186,10 +270,6 @@ class ViolationCounter(Transform):
             keys = [k for k in candidates if (k if isinstance(k, str) else k[-1]) != "truncated"]
             self.__dict__["_done_keys_cache"] = keys
         return keys
-
-    def _reset_keys(self) -> list[NestedKey]:
-        parent = self.parent
-        return list(parent._filtered_reset_keys) if parent is not None else ["_reset"]
 
     def empty_cache(self) -> None:
         self.__dict__.pop("_done_keys_cache", None)
@@ -240,7 +320,7 @@ class ViolationCounter(Transform):
             # a tensordict without a device: put the new entries where its data is
             leaf = next(iter(tensordict_reset.values(True, True)), None)
             device = leaf.device if isinstance(leaf, torch.Tensor) else None
-        mask = reset_mask(tensordict, self._reset_keys(), batch_size)
+        mask = reset_mask(tensordict, parent_reset_keys(self), batch_size)
         previous = None if tensordict is None else tensordict.get(self._episode_key, None)
         if previous is None or mask is None:
             episode = torch.zeros(batch_size, dtype=torch.int64, device=device)
@@ -323,8 +403,9 @@ class ViolationCounter(Transform):
         return done_spec
 
     def __repr__(self) -> str:
-        source = f"cost_key={self._in_key!r}" if self.use_cost else f"in_key={self._in_key!r}"
-        return (
-            f"{type(self).__name__}({source}, threshold={self.threshold}, "
-            f"terminate_on_violation={self.terminate_on_violation})"
+        options = (
+            f"threshold={self.threshold}, terminate_on_violation={self.terminate_on_violation}"
         )
+        if self.use_cost:
+            return f"{type(self).__name__}.from_cost({self._in_key!r}, {options})"
+        return f"{type(self).__name__}(in_key={self._in_key!r}, {options})"
