@@ -1,6 +1,9 @@
 # Every target sets itself up on a fresh clone: the venv is created and the package
-# installed (with the dev extra) whenever .venv is missing or pyproject.toml changed.
+# installed with the dev extra (the components, the simulators of the `tasks` extra, the
+# `recipes` extra and the test/docs tools) whenever .venv is missing or pyproject.toml changed.
 PYTHON ?= python3
+# the task `make run` trains on: reacher, racecar or ant
+TASK ?= reacher
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-stamp
@@ -26,9 +29,10 @@ test: lint
 docs: install
 	$(VENV)/bin/sphinx-build -W --keep-going -q -b html docs docs/_build/html
 
-# the main job: the three-step curriculum on Reacher with its defaults (resumes if interrupted)
+# the main job: the three-step curriculum with its defaults, on Reacher unless TASK says
+# otherwise (resumes if interrupted)
 run: install
-	WANDB_MODE=$${WANDB_MODE:-offline} $(PY) recipes/curriculum/curriculum.py
+	WANDB_MODE=$${WANDB_MODE:-offline} $(PY) recipes/curriculum/curriculum.py env.task=$(TASK)
 
 demo: install
 	$(PY) recipes/demo_tasks.py

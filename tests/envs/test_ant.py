@@ -11,14 +11,13 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.envs import SafeAntEnv, get_task, make_env
 from torchrl_safe.envs.ant import (
     ANT_OBS_DIM,
     BUFFER_WIDTH,
     HALF_WIDTH,
     RESET_NOISE_SCALE,
     Y_OFFSET,
-    SafeAntEnv,
     ant_constraint,
     ant_reward,
     ant_termination,

@@ -191,3 +191,26 @@ def test_gym_env_pickles(task):
     assert clone.metadata["render_modes"] == ["rgb_array"]
     env.close()
     clone.close()
+
+
+def test_task_specs_agree_with_the_gymnasium_registration(task):
+    from torchrl_safe.registration import GYM_TASKS
+
+    spec, gym_task = get_task(task), GYM_TASKS[task]
+    for env_id, constrained in ((spec.constrained_id, True), (spec.free_id, False)):
+        registered = gym.spec(env_id)
+        assert registered.entry_point == gym_task.entry_point
+        assert registered.max_episode_steps == spec.max_episode_steps
+        assert registered.kwargs == {"constrained": constrained}
+    assert spec.context_keys == gym_task.context_keys
+
+
+def test_task_modules_reach_their_env_class_lazily():
+    import torchrl_safe.envs as envs
+    from torchrl_safe.envs import ant, racecar, reacher
+
+    assert reacher.SafeReacherEnv is envs.SafeReacherEnv
+    assert racecar.SafeRacecarEnv is envs.SafeRacecarEnv
+    assert ant.SafeAntEnv is envs.SafeAntEnv
+    with pytest.raises(AttributeError, match="has no attribute 'SafeHopperEnv'"):
+        envs.SafeHopperEnv  # noqa: B018

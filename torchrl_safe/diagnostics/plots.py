@@ -1,16 +1,22 @@
-"""Plots of chapter 3 (model learning) and of the curriculum's runs, as PNG files."""
+"""Plots of chapter 3 (model learning) and of the curriculum's runs, as PNG files.
+
+matplotlib is imported when a plot is drawn, not with the package. The figures are built as
+:class:`matplotlib.figure.Figure` objects without pyplot, so no display is needed (or
+available on CI) and the caller's pyplot backend and open figures are left alone.
+"""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Sequence
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only: no display is needed (or available on CI)
-import matplotlib.pyplot as plt  # noqa: E402
-
 __all__ = ["plot_dynamics_history", "plot_curves", "plot_choice_paths", "POSITION_INDICES"]
+
+
+def _figure(**kwargs):
+    from matplotlib.figure import Figure
+
+    return Figure(**kwargs)
 
 
 def plot_dynamics_history(history: Sequence[dict], path: str | os.PathLike) -> None:
@@ -21,7 +27,8 @@ def plot_dynamics_history(history: Sequence[dict], path: str | os.PathLike) -> N
         path: the PNG to write.
     """
     epochs = [h["epoch"] for h in history]
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig = _figure(figsize=(5, 3.2))
+    ax = fig.subplots()
     ax.plot(epochs, [h["train_loss"] for h in history], label="train")
     ax.plot(epochs, [h["val_loss"] for h in history], label="validation")
     ax.set_xlabel("epoch")
@@ -30,7 +37,6 @@ def plot_dynamics_history(history: Sequence[dict], path: str | os.PathLike) -> N
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 def plot_curves(
@@ -42,7 +48,8 @@ def plot_curves(
     title: str | None = None,
 ) -> None:
     """Line plot of named ``(x, y)`` series (e.g. return or violations against real steps)."""
-    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    fig = _figure(figsize=(5.5, 3.4))
+    ax = fig.subplots()
     for name, (x, y) in series.items():
         ax.plot(list(x), list(y), label=name)
     ax.set_xlabel(xlabel)
@@ -52,7 +59,6 @@ def plot_curves(
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 #: the observation entries that hold each task's planar position (x, y)
@@ -89,7 +95,8 @@ def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.
     ``observation``, ``choice`` and the task's context keys (``goal`` is drawn if present).
     """
     ix, iy = POSITION_INDICES[task]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4.2))
+    fig = _figure(figsize=(9, 4.2))
+    axes = fig.subplots(1, 2)
     for ax, episodes, title in (
         (axes[0], rollouts[:1], "one episode"),
         (axes[1], rollouts, f"{len(rollouts)} episodes"),
@@ -111,4 +118,3 @@ def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.
         ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)

@@ -1,10 +1,16 @@
-"""The task registry: gymnasium ids and the torch functions of each task."""
+"""The task registry: the torch functions and scripted demos of each task, by short name.
+
+The gymnasium ids themselves are registered by :mod:`torchrl_safe.registration` on
+``import torchrl_safe``; a task's ids, time limit and context keys come from there, so the
+two registries cannot disagree.
+"""
 
 from __future__ import annotations
 
-import gymnasium as gym
+from typing import Any
 
 from torchrl_safe.envs.base import TaskSpec
+from torchrl_safe.registration import GYM_TASKS
 
 __all__ = ["TASKS", "register_task", "get_task"]
 
@@ -12,21 +18,24 @@ __all__ = ["TASKS", "register_task", "get_task"]
 TASKS: dict[str, TaskSpec] = {}
 
 
-def register_task(spec: TaskSpec, entry_point: str) -> TaskSpec:
-    """Registers ``spec`` and its two gymnasium ids (constrained and free twin).
+def register_task(name: str, **functions: Any) -> TaskSpec:
+    """Builds and records the :class:`TaskSpec` of the task ``name`` of ``GYM_TASKS``.
 
-    ``entry_point`` is the ``"module:Class"`` of the env; the free twin gets
-    ``constrained=False``.
+    ``functions`` are the spec's ``reward_fn``, ``termination_fn``, ``unsafe_demo`` and
+    ``safe_demo``; the ids, time limit and context keys are the gymnasium registration's.
     """
-    TASKS[spec.name] = spec
-    for env_id, constrained in ((spec.constrained_id, True), (spec.free_id, False)):
-        if env_id not in gym.registry:
-            gym.register(
-                id=env_id,
-                entry_point=entry_point,
-                max_episode_steps=spec.max_episode_steps,
-                kwargs={"constrained": constrained},
-            )
+    if name not in GYM_TASKS:
+        raise ValueError(f"name must be one of {sorted(GYM_TASKS)}, got {name!r}.")
+    gym_task = GYM_TASKS[name]
+    spec = TaskSpec(
+        name=name,
+        constrained_id=gym_task.constrained_id,
+        free_id=gym_task.free_id,
+        context_keys=gym_task.context_keys,
+        max_episode_steps=gym_task.max_episode_steps,
+        **functions,
+    )
+    TASKS[name] = spec
     return spec
 
 
