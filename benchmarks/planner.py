@@ -6,8 +6,11 @@ obs+act -> 200 -> 200 -> 200 -> obs; CEM with optim_steps=1, top_k=1 and MPPI wi
 optim_steps=1 do the same model work as one random-shooting call. "bare MLP" is the time of
 the k batched forwards of the MLP alone on [N, obs+act] inputs: the floor for any planner.
 Every configuration is timed in one run, alternating the planners, median of --repeats calls.
+Random shooting imagines through LearnedModelEnv's batched hook (``imagine_transitions``, the
+two transforms applied once on all ``N x k`` transitions); CEM and MPPI through ``env.rollout``.
 
-    python benchmarks/planner.py [--repeats 5]
+    python benchmarks/planner.py [--repeats 5] [--tasks reacher ant] [--candidates 500 1000]
+        [--horizons 10 20] [--hidden 200 200 200]
 """
 
 from __future__ import annotations
@@ -28,11 +31,11 @@ from torchrl_safe.planners import RandomShootingPlanner
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
 
 
-def model_env(task: str):
+def model_env(task: str, hidden_sizes=(200, 200, 200)):
     real = make_env(task, seed=0)
     obs_dim = real.observation_spec["observation"].shape[-1]
     act_dim = real.action_spec.shape[-1]
-    model = DynamicsModel(obs_dim, act_dim, hidden_sizes=(200, 200, 200))
+    model = DynamicsModel(obs_dim, act_dim, hidden_sizes=tuple(hidden_sizes))
     env = TransformedEnv(
         LearnedModelEnv(model, real, task=task), ConstraintDistance(make_constraint(task))
     )
@@ -53,6 +56,10 @@ def time_call(fn, repeats: int) -> float:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--tasks", nargs="+", default=["reacher", "ant"])
+    parser.add_argument("--candidates", nargs="+", type=int, default=[500, 1000])
+    parser.add_argument("--horizons", nargs="+", type=int, default=[10, 20])
+    parser.add_argument("--hidden", nargs="+", type=int, default=[200, 200, 200])
     args = parser.parse_args(argv)
     torch.manual_seed(0)
     header = (
@@ -62,12 +69,12 @@ def main(argv=None):
     print(f"ms per planning call, torch threads = {torch.get_num_threads()}")
     print(header)
     print("-" * len(header))
-    for task in ("reacher", "ant"):
-        real, env, model = model_env(task)
+    for task in args.tasks:
+        real, env, model = model_env(task, args.hidden)
         state = real.reset()
         obs_dim = model.observation_dim
-        for n in (500, 1000):
-            for k in (10, 20):
+        for n in args.candidates:
+            for k in args.horizons:
                 rs = RandomShootingPlanner(env, planning_horizon=k, num_candidates=n)
                 cem = CEMPlanner(env, k, optim_steps=1, num_candidates=n, top_k=1)
                 value = TensorDictModule(

@@ -138,3 +138,59 @@ def test_rollout_past_a_predicted_done_without_initial_states():
     assert rollout.batch_size == (4, 3)
     with pytest.raises(ValueError, match="needs the start states"):
         env.reset()
+
+
+@pytest.mark.parametrize("task, ensemble_size", [("reacher", 1), ("racecar", 1), ("reacher", 3)])
+@pytest.mark.parametrize("per_step", [False, True])
+def test_imagine_transitions_equals_env_step(task, ensemble_size, per_step):
+    # the batched hook, then the point-wise transforms' forward on its [B, k] output, gives
+    # what env.step gives step by step: observations, rewards, dones, distances
+    real, env, starts = build(task, ensemble_size=ensemble_size)
+    safe_env = TransformedEnv(env, ConstraintDistance(make_constraint(task)))
+    safe_env.append_transform(PotentialFieldReward(coef=1e-3, mode="add", weight=0.5))
+    transforms = list(safe_env.transform)
+    assert all(t.pointwise_in_time is True for t in transforms)
+    start = safe_env.reset(starts[:5].clone())  # draws the ensemble members
+    before = start.clone()
+    k = 4
+    actions = safe_env.action_spec.rand(torch.Size([5, k]))
+    given = actions if not per_step else (lambda t, state: actions[:, t])
+    out = env.imagine_transitions(start, given, horizon=None if not per_step else k)
+    for transform in transforms:
+        out = transform(out)
+    assert out.batch_size == (5, k)
+    assert (start == before).all()  # the start states are not modified
+    keys = [
+        "observation",
+        "action",
+        ("next", "observation"),
+        ("next", "reward"),
+        ("next", "task_reward"),
+        ("next", "done"),
+        ("next", "terminated"),
+        ("next", "constraint_distance"),
+    ]
+    state, steps = start.clone(), []
+    for t in range(k):
+        state = safe_env.step(state.set("action", actions[:, t]))
+        steps.append(state.select(*keys).clone())
+        state = state["next"]
+    reference = torch.stack(steps, 1)
+    for key in keys:
+        torch.testing.assert_close(out[key], reference[key], rtol=0, atol=0, msg=str(key))
+    real.close()
+
+
+def test_imagine_transitions_bad_arguments():
+    real, env, starts = build("reacher")
+    start = starts[:3].clone()
+    with pytest.raises(ValueError, match=r"actions must have the shape \[\*B, k, \*action_shape\]"):
+        env.imagine_transitions(start, torch.zeros(4, 2, 2))
+    with pytest.raises(ValueError, match=r"\[\*B, 5, \*action_shape\]"):
+        env.imagine_transitions(start, torch.zeros(3, 2, 2), horizon=5)
+    with pytest.raises(ValueError, match="horizon must be an int >= 1"):
+        env.imagine_transitions(start, lambda t, s: torch.zeros(3, 2))
+    with pytest.raises(TypeError, match="actions must be a tensor"):
+        env.imagine_transitions(start, "zeros", horizon=2)
+    with pytest.raises(KeyError, match="start lacks 'observation'"):
+        env.imagine_transitions(start.exclude("observation"), torch.zeros(3, 2, 2))

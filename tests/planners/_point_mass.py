@@ -2,7 +2,9 @@
 
 The real env is a small pure-torch TorchRL env; :class:`PointMassModel` offers the
 ``predict`` interface of :class:`~torchrl_safe.models.DynamicsModel` with the true dynamics,
-so that a planner's safety can be tested apart from model error.
+so that a planner's safety can be tested apart from model error. :class:`PointMassModelEnv`
+is the same dynamics as a plain TorchRL ``ModelBasedEnvBase`` (not a ``LearnedModelEnv``):
+planners must fall back to ``env.step`` on it.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
+from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_safe.constraints import BoxObstacle
 
@@ -96,3 +99,38 @@ def greedy_action(td: TensorDictBase) -> torch.Tensor:
     """Heads straight for the goal (a damped proportional controller)."""
     obs = td["observation"]
     return (2.0 * (td["goal"] - obs[..., :2]) - 1.0 * obs[..., 2:]).clamp(-1, 1)
+
+
+class PointMassModelEnv(ModelBasedEnvBase):
+    """The exact dynamics as a batch-unlocked TorchRL model env without a batched hook."""
+
+    def __init__(self):
+        super().__init__(PointMassModel(), batch_size=torch.Size([]))
+        self.observation_spec = Composite(
+            observation=Unbounded((4,)), goal=Unbounded((2,)), shape=()
+        )
+        self.state_spec = self.observation_spec.clone()
+        self.action_spec = Bounded(-1.0, 1.0, (2,))
+        self.reward_spec = Unbounded((1,))
+
+    def _step(self, td):
+        batch = td.batch_size
+        next_obs = point_mass_step(td["observation"], td["action"])
+        transition = td.select("observation", "goal", "action")
+        transition["next"] = TensorDict({"observation": next_obs}, batch)
+        done = torch.zeros(*batch, 1, dtype=torch.bool)
+        return TensorDict(
+            {
+                "observation": next_obs,
+                "goal": td["goal"],
+                "reward": point_mass_reward(transition).reshape(*batch, 1),
+                "done": done,
+                "terminated": done.clone(),
+            },
+            batch,
+        )
+
+    def _reset(self, td=None, **kwargs):
+        state = td.select("observation", "goal").clone()
+        done = torch.zeros(*td.batch_size, 1, dtype=torch.bool)
+        return state.update({"done": done, "terminated": done.clone()})

@@ -70,14 +70,30 @@ def test_keys_shapes_seed_and_plan():
     out = planner(td)
     assert out["choice"].shape == (3,) and out["choice"].dtype == torch.int64
     assert out["action"].shape == (3, 2)
+    assert planner.action_spec.is_in(out["action"])
     for key in before.keys(True, True):
         assert torch.equal(out[key], before[key])
-    plan = planner.last_plan
-    assert plan["plan_choices"].shape == (3, 5)
-    assert torch.equal(plan["plan_choices"][:, 0], out["choice"])
+    plan = out["plan"]
+    assert set(plan.keys()) == {"choices", "actions", "return", "min_distance", "observations"}
+    assert plan["choices"].shape == (3, 5) and plan["actions"].shape == (3, 5, 2)
+    assert plan["return"].shape == plan["min_distance"].shape == (3,)
+    assert torch.equal(plan["choices"][:, 0], out["choice"])
+    assert torch.equal(plan["actions"][:, 0], out["action"])  # the policies act within bounds
     torch.manual_seed(1)
     again = planner(before.clone())
-    assert torch.equal(again["choice"], out["choice"])
+    assert (again["plan"] == plan).all() and torch.equal(again["choice"], out["choice"])
+
+
+def test_plan_follows_the_chosen_policies_on_the_predicted_states():
+    real = PointMassEnv()
+    free, safe = policies()
+    planner = ChoicePlanner(model_env(real), [free, safe], planning_horizon=4, num_candidates=8)
+    torch.manual_seed(0)
+    plan = planner.plan(real.reset())
+    state = real.reset()
+    state["observation"] = plan["observations"][0]  # the first predicted state
+    chosen = [free, safe][int(plan["choices"][1])]
+    torch.testing.assert_close(plan["actions"][1], chosen(state)["action"])
 
 
 @pytest.mark.parametrize(

@@ -1,4 +1,5 @@
-"""RandomShootingPlanner: safety with an exact model, shapes, specs, seeding, ensembles."""
+"""RandomShootingPlanner and imagination: safety with an exact model, the plan in the
+tensordict, specs, seeding, ensembles, the batched hook against env.step, the fallback."""
 
 import pytest
 import torch
@@ -6,26 +7,38 @@ from _point_mass import (
     WALL,
     PointMassEnv,
     PointMassModel,
+    PointMassModelEnv,
     greedy_action,
     point_mass_reward,
     point_mass_termination,
 )
 from tensordict import TensorDict
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Transform, TransformedEnv
 
 from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
 from torchrl_safe.models import DynamicsModel
-from torchrl_safe.planners import RandomShootingPlanner, imagine
+from torchrl_safe.planners import (
+    RandomShootingPlanner,
+    imagine,
+    imagine_transitions,
+    mask_after_done,
+    pointwise_model_env,
+)
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
 
 
-def point_mass_model_env(real, mode="add", coef=0.01, weight=1.0):
-    base = LearnedModelEnv(
-        PointMassModel(),
-        real,
-        reward_fn=point_mass_reward,
-        termination_fn=point_mass_termination,
-        context_keys=["goal"],
+def point_mass_model_env(real, mode="add", coef=0.01, weight=1.0, generic=False):
+    """The exact model as a LearnedModelEnv, or (``generic``) as a plain ModelBasedEnvBase."""
+    base = (
+        PointMassModelEnv()
+        if generic
+        else LearnedModelEnv(
+            PointMassModel(),
+            real,
+            reward_fn=point_mass_reward,
+            termination_fn=point_mass_termination,
+            context_keys=["goal"],
+        )
     )
     env = TransformedEnv(base, ConstraintDistance(WALL))
     return env.append_transform(PotentialFieldReward(coef=coef, mode=mode, weight=weight))
@@ -74,21 +87,40 @@ def reacher_model_env(ensemble_size=1):
 
 
 @pytest.mark.parametrize("batch", [(), (3,)])
-def test_output_in_spec_keys_untouched_and_plan_exposed(batch):
+def test_output_in_spec_keys_untouched_and_plan_in_the_tensordict(batch):
     real, env = reacher_model_env()
     td = real.reset()
     if batch:
         td = td.expand(*batch).clone()
     before = td.clone()
-    planner = RandomShootingPlanner(env, planning_horizon=4, num_candidates=32, write_plan=True)
+    planner = RandomShootingPlanner(env, planning_horizon=4, num_candidates=32)
     out = planner(td)
     assert out["action"].shape == (*batch, 2)
     assert env.action_spec.is_in(out["action"])
     for key in before.keys(True, True):
         assert torch.equal(out[key], before[key]), key
-    assert out["plan_actions"].shape == (*batch, 4, 2)
-    assert torch.equal(out["plan_actions"][..., 0, :], out["action"])
-    assert out["plan_min_distance"].shape == batch
+    plan = out["plan"]
+    assert set(plan.keys()) == {"actions", "return", "min_distance", "observations"}
+    assert plan["actions"].shape == (*batch, 4, 2)
+    assert env.action_spec.is_in(plan["actions"])
+    assert torch.equal(plan["actions"][..., 0, :], out["action"])
+    assert plan["return"].shape == plan["min_distance"].shape == batch
+    assert plan["observations"].shape == (*batch, 4, 8)
+    for key in (("plan", "actions"), ("plan", "return"), ("plan", "min_distance")):
+        assert key in planner.out_keys
+    # plan() gives the same plan under the same seed, without writing anything
+    torch.manual_seed(0)
+    first = planner(before.clone())["plan"]
+    torch.manual_seed(0)
+    again = planner.plan(before)
+    assert (first == again).all()
+    assert "plan" not in before.keys() and "action" not in before.keys()
+
+
+def test_plan_key_is_configurable():
+    real, env = reacher_model_env()
+    out = RandomShootingPlanner(env, 3, 8, plan_key=("expert", "plan"))(real.reset())
+    assert out["expert", "plan", "actions"].shape == (3, 2) and "plan" not in out.keys()
 
 
 def test_same_seed_same_plan_other_seed_other_plan():
@@ -111,7 +143,7 @@ def test_plan_is_the_best_of_the_imagined_candidates():
     td = real.reset()
     planner = RandomShootingPlanner(env, planning_horizon=6, num_candidates=50)
     torch.manual_seed(0)
-    planner(td.clone())
+    plan = planner(td.clone())["plan"]
     torch.manual_seed(0)
     sequences = env.action_spec.rand(torch.Size([50, 6]))
     start = td.select("observation", "goal").expand(50).clone()
@@ -121,24 +153,63 @@ def test_plan_is_the_best_of_the_imagined_candidates():
         state = env.step(state.set("action", sequences[:, t]))
         returns += state["next", "reward"].squeeze(-1)
         state = state["next"]
-    torch.testing.assert_close(planner.last_plan["plan_return"], returns.max())
-    assert torch.equal(planner.last_plan["plan_actions"], sequences[returns.argmax()])
+    torch.testing.assert_close(plan["return"], returns.max())
+    assert torch.equal(plan["actions"], sequences[returns.argmax()])
 
 
-def test_imagine_matches_env_rollout():
-    real, env = reacher_model_env()
-    start = real.reset().select("observation", "goal").expand(8).clone()
-    actions = env.action_spec.rand(torch.Size([8, 5]))
-    imagined = imagine(env, start.clone(), 5, lambda t, _: actions[:, t])
+def env_step_reference(env, start, actions):
+    """Per-step rewards, dones, distances and next observations from env.step."""
     state = env.reset(start.clone())
-    rewards, distances = [], []
-    for t in range(5):
+    rewards, dones, distances, observations = [], [], [], []
+    for t in range(actions.shape[1]):
         state = env.step(state.set("action", actions[:, t]))
         rewards.append(state["next", "reward"].squeeze(-1))
+        dones.append(state["next", "done"].squeeze(-1))
         distances.append(state["next", "constraint_distance"])
+        observations.append(state["next", "observation"])
         state = state["next"]
-    torch.testing.assert_close(imagined.rewards, torch.stack(rewards, -1))
-    torch.testing.assert_close(imagined.distances, torch.stack(distances, -1))
+    return [torch.stack(x, 1) for x in (rewards, dones, distances, observations)]
+
+
+@pytest.mark.parametrize("as_function", [False, True])
+def test_batched_imagination_equals_env_step(as_function):
+    real, env = reacher_model_env()
+    assert pointwise_model_env(env) is not None  # both transforms declare pointwise_in_time
+    start = real.reset().select("observation", "goal").expand(8).clone()
+    before = start.clone()
+    actions = env.action_spec.rand(torch.Size([8, 5]))
+    given = (lambda t, _: actions[:, t]) if as_function else actions
+    imagined = imagine(env, start, 5, given)
+    assert (start == before).all() and "action" not in start.keys()  # inputs untouched
+    rewards, dones, distances, observations = env_step_reference(env, start, actions)
+    assert torch.equal(imagined.rewards, rewards)
+    assert torch.equal(imagined.dones, dones)
+    assert torch.equal(imagined.distances, distances)
+    assert torch.equal(imagined.observations, observations)
+    assert torch.equal(imagined.actions, actions)
+
+
+def test_reward_key_is_a_key_of_the_step_output_as_in_cem():
+    real, env = reacher_model_env()
+    td = real.reset()
+    by_field = RandomShootingPlanner(env, 4, 40)
+    by_task = RandomShootingPlanner(env, 4, 40, reward_key=("next", "task_reward"))
+    torch.manual_seed(0)
+    field_plan = by_field.plan(td)
+    torch.manual_seed(0)
+    task_plan = by_task.plan(td)
+    # the same candidates, ranked by another entry of the transitions
+    start = td.select("observation", "goal").expand(40).clone()
+    torch.manual_seed(0)
+    sequences = env.action_spec.rand(torch.Size([40, 4]))
+    transitions = imagine_transitions(env, start, 4, sequences)
+    task_returns = transitions["next", "task_reward"].squeeze(-1).sum(-1)
+    field_returns = transitions["next", "reward"].squeeze(-1).sum(-1)
+    torch.testing.assert_close(task_plan["return"], task_returns.max())
+    torch.testing.assert_close(field_plan["return"], field_returns.max())
+    # a root-level key (the old meaning) is refused with the accepted form
+    with pytest.raises(KeyError, match=r"reward_key='reward' is not in the imagined transitions"):
+        RandomShootingPlanner(env, 4, 8, reward_key="reward")(td)
 
 
 def test_ensemble_pessimistic_uses_every_member():
@@ -148,7 +219,8 @@ def test_ensemble_pessimistic_uses_every_member():
     )
     out = planner(real.reset())
     assert out["action"].shape == (2,)
-    assert planner.last_plan["plan_actions"].shape == (3, 2)
+    assert out["plan", "actions"].shape == (3, 2)
+    assert env.action_spec.is_in(out["action"])
 
 
 def test_proposal_policy_with_noise():
@@ -185,29 +257,59 @@ def test_batch_locked_env_is_refused():
 
 
 def test_imagined_done_masks_later_rewards():
-    from torchrl_safe.planners import mask_after_done
-
     rewards = torch.ones(2, 4)
     dones = torch.tensor([[False, True, False, True], [False, False, False, False]])
     assert mask_after_done(rewards, dones).tolist() == [[1, 1, 0, 0], [1, 1, 1, 1]]
     assert TensorDict({}, []).is_empty()
 
 
-def test_batched_and_step_by_step_imagination_agree():
-    from torchrl_safe.planners import pointwise_model_env
+class Unmarked(Transform):
+    """A transform that does not declare pointwise_in_time (it changes nothing)."""
 
-    real, env = reacher_model_env()
-    assert pointwise_model_env(env) is not None
-    # a stateful transform (its own _step) makes imagine fall back to stepping the env
-    stepped = env.append_transform(ViolationCounter())
+    def _call(self, next_tensordict):
+        return next_tensordict
+
+
+@pytest.mark.parametrize("extra", ["violation_counter", "unmarked"])
+def test_step_by_step_fallback_agrees_with_the_batched_path(extra):
+    _, batched = reacher_model_env()
+    real, stepped = reacher_model_env()
+    # a stateful transform, or one that declares nothing, makes imagine step the env
+    stepped = stepped.append_transform(ViolationCounter() if extra != "unmarked" else Unmarked())
     assert pointwise_model_env(stepped) is None
     start = real.reset().select("observation", "goal").expand(6).clone()
-    actions = env.action_spec.rand(torch.Size([6, 4]))
-    fast = imagine(reacher_model_env()[1], start.clone(), 4, lambda t, _: actions[:, t])
-    slow = imagine(stepped, stepped.reset(start.clone()), 4, lambda t, _: actions[:, t])
-    torch.testing.assert_close(fast.rewards, slow.rewards)
-    torch.testing.assert_close(fast.distances, slow.distances)
-    assert torch.equal(fast.dones, slow.dones)
+    before = start.clone()
+    actions = batched.action_spec.rand(torch.Size([6, 4]))
+    fast = imagine(batched, start, 4, actions)
+    slow = imagine(stepped, start, 4, lambda t, _: actions[:, t])
+    assert (start == before).all() and "action" not in start.keys()
+    for name in ("rewards", "dones", "distances", "observations", "actions"):
+        assert torch.equal(getattr(fast, name), getattr(slow, name)), name
+    assert slow.transitions.batch_size == fast.transitions.batch_size == (6, 4)
+
+
+def test_fallback_on_a_model_env_that_is_not_a_learned_model_env():
+    real = PointMassEnv()
+    learned = point_mass_model_env(real)
+    generic = point_mass_model_env(real, generic=True)
+    assert pointwise_model_env(learned) is not None and pointwise_model_env(generic) is None
+    start = real.reset().expand(5).clone()
+    actions = generic.action_spec.rand(torch.Size([5, 6]))
+    rewards, dones, distances, observations = env_step_reference(generic, start, actions)
+    imagined = imagine(generic, start, 6, actions)
+    assert torch.equal(imagined.rewards, rewards) and torch.equal(imagined.dones, dones)
+    assert torch.equal(imagined.distances, distances)
+    assert torch.equal(imagined.observations, observations)
+    # and a planner gives the same plan on either env under the same seed
+    td = real.reset()
+    plans = []
+    for env in (learned, generic):
+        planner = RandomShootingPlanner(env, planning_horizon=6, num_candidates=50)
+        torch.manual_seed(2)
+        out = planner(td.clone())
+        assert env.action_spec.is_in(out["action"])
+        plans.append(out["plan"])
+    assert (plans[0] == plans[1]).all()
 
 
 def test_proposal_fraction_mixes_uniform_candidates():

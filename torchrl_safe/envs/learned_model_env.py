@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Protocol, runtime_checkable
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -13,12 +14,55 @@ from torchrl.envs.model_based import ModelBasedEnvBase
 
 from torchrl_safe.envs.registry import get_task
 
-__all__ = ["LearnedModelEnv", "ENSEMBLE_MODES"]
+__all__ = [
+    "LearnedModelEnv",
+    "ENSEMBLE_MODES",
+    "BatchedImagination",
+    "POINTWISE_IN_TIME",
+    "is_pointwise_in_time",
+]
 
 #: how an ensemble model is used: a member per trajectory, or the members' mean.
 ENSEMBLE_MODES = ("per_trajectory", "mean")
 
+#: The class attribute by which a ``Transform`` declares that it is point-wise in time: its
+#: public ``forward`` on a transition tensordict ``[*B, k]`` (root = states and actions,
+#: ``"next"`` = what the env's step returned) writes the same ``"next"`` entries as its step
+#: inside a ``TransformedEnv`` would, for every step at once. That holds for a transform whose
+#: step output depends on the current transition only (no state kept across steps, no
+#: transformed inputs): :class:`~torchrl_safe.transforms.ConstraintDistance` and
+#: :class:`~torchrl_safe.transforms.PotentialFieldReward` set it; a stateful transform such as
+#: :class:`~torchrl_safe.transforms.ViolationCounter` does not. A subclass that changes how
+#: the transform steps must set it back to ``False``.
+POINTWISE_IN_TIME = "pointwise_in_time"
+
 TensorDictFn = Callable[[TensorDictBase], torch.Tensor]
+#: per-step actions: ``(t, state) -> action [*B, *A]``, ``state`` holding the predicted state
+ActionFn = Callable[[int, TensorDictBase], torch.Tensor]
+
+
+def is_pointwise_in_time(transform) -> bool:
+    """Whether ``transform`` declares :data:`POINTWISE_IN_TIME` (``True``, not just truthy)."""
+    return getattr(transform, POINTWISE_IN_TIME, False) is True
+
+
+@runtime_checkable
+class BatchedImagination(Protocol):
+    """A model env that imagines ``k`` steps of a batch of states in one call.
+
+    Implemented by :class:`LearnedModelEnv`; see
+    :meth:`LearnedModelEnv.imagine_transitions` for the contract. Planners use it where the
+    env (and every transform over it, see :data:`POINTWISE_IN_TIME`) allows, and step the env
+    with ``env.step`` otherwise.
+    """
+
+    def imagine_transitions(
+        self,
+        start: TensorDictBase,
+        actions: torch.Tensor | ActionFn,
+        *,
+        horizon: int | None = None,
+    ) -> TensorDictBase: ...
 
 
 class LearnedModelEnv(ModelBasedEnvBase):
@@ -54,6 +98,10 @@ class LearnedModelEnv(ModelBasedEnvBase):
     episode; PETS's TS-:math:`\\infty`) unless the reset tensordict gives it; a planner that
     wants all members replicates its candidates once per member and sets the entry itself.
     ``ensemble_mode="mean"`` steps with the members' mean.
+
+    Planners imagine through the public batched hook :meth:`imagine_transitions` (``k`` steps
+    of a batch in one call, the same values as ``k`` calls of ``env.step``) rather than
+    ``step``; see :class:`BatchedImagination`.
 
     Args:
         dynamics_model (DynamicsModel): the model; it must offer
@@ -221,6 +269,132 @@ class LearnedModelEnv(ModelBasedEnvBase):
         if "truncated" in self.done_spec.keys():
             next_td.set("truncated", torch.zeros_like(terminated))
         return transition
+
+    # -- batched imagination ----------------------------------------------------------------
+    def imagine_transitions(
+        self,
+        start: TensorDictBase,
+        actions: torch.Tensor | ActionFn,
+        *,
+        horizon: int | None = None,
+    ) -> TensorDictBase:
+        """``k`` imagined steps from ``start``, as one transition tensordict ``[*B, k]``.
+
+        The public batched-imagination hook (:class:`BatchedImagination`). The model is
+        stepped ``k`` times; then the task's reward and termination (:meth:`task_outputs`) run
+        once on all ``B x k`` transitions. The result holds, like a rollout of
+        :meth:`~torchrl.envs.EnvBase.step` calls stacked along a last batch dim, the
+        observation, context keys, ensemble member and action at the root and the predicted
+        observation, the carried entries, ``reward``, ``terminated``, ``done`` (and
+        ``truncated``) in ``"next"``: the values ``env.step`` gives step by step (tested).
+        Every trajectory runs the full horizon, past a predicted ``done`` (planners mask what
+        follows it). The transforms of a ``TransformedEnv`` over this env are not applied:
+        those that are point-wise in time (:data:`POINTWISE_IN_TIME`) can be, with their
+        ``forward`` on the result (:func:`torchrl_safe.planners.imagine_transitions` does).
+
+        Args:
+            start (TensorDictBase): the start states, batch ``[*B]``: the observation, the
+                context keys and, for a ``"per_trajectory"`` ensemble, ``"ensemble_member"``
+                (without it the members' mean is used). Not modified.
+            actions (Tensor or callable): the action sequences ``[*B, k, *action_shape]``, or
+                ``(t, state) -> action [*B, *action_shape]``, called at each step with the
+                predicted state (a policy reads it).
+
+        Keyword Args:
+            horizon (int): ``k``; required with a callable, else read from ``actions``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_safe.envs import make_env
+            >>> from torchrl_safe.models import DynamicsModel
+            >>> real = make_env("reacher", seed=0)
+            >>> env = LearnedModelEnv(DynamicsModel(8, 2, hidden_sizes=(32,)), real, task="reacher")
+            >>> start = real.reset().expand(5).clone()
+            >>> out = env.imagine_transitions(start, env.action_spec.rand((5, 3)))
+            >>> out.batch_size, out["next", "reward"].shape
+            (torch.Size([5, 3]), torch.Size([5, 3, 1]))
+        """
+        obs_key = self.observation_key
+        if obs_key not in start.keys(True):
+            raise KeyError(
+                f"{type(self).__name__}.imagine_transitions: start lacks {obs_key!r}; its keys "
+                f"are {list(start.keys(True, True))}."
+            )
+        batch = start.batch_size
+        dim = len(batch)
+        if isinstance(actions, torch.Tensor):
+            if (
+                actions.dim() <= dim
+                or actions.shape[:dim] != batch
+                or (horizon is not None and actions.shape[dim] != horizon)
+            ):
+                k = "k" if horizon is None else str(horizon)
+                raise ValueError(
+                    f"{type(self).__name__}.imagine_transitions: actions must have the shape "
+                    f"[*B, {k}, *action_shape] with B = {list(batch)}, got "
+                    f"{list(actions.shape)}."
+                )
+            horizon = actions.shape[dim]
+        elif not callable(actions):
+            raise TypeError(
+                "actions must be a tensor [*B, k, *action_shape] or a callable "
+                f"(t, state) -> action; got {type(actions).__name__}."
+            )
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}.")
+        carried = [k for k in self.context_keys if k in start.keys(True)]
+        if self.uses_members and self.member_key in start.keys():
+            carried.append(self.member_key)
+        state = start.select(obs_key, *carried)
+        if isinstance(actions, torch.Tensor):
+            observations, taken = self._model_steps(state, actions, horizon)
+        else:
+            observations, taken = self._policy_steps(state, actions, horizon, carried)
+        obs = torch.stack(observations, dim=dim)  # [*B, k + 1, obs]
+        steps = torch.Size([*batch, horizon])
+        # the context is constant in time: expanded views, no copies
+        context = {
+            k: start.get(k).unsqueeze(dim).expand(*steps, *start.get(k).shape[dim:])
+            for k in carried
+        }
+        transitions = TensorDict(
+            {
+                obs_key: obs.narrow(dim, 0, horizon),
+                self.action_key: torch.stack(taken, dim),
+                **context,
+            },
+            steps,
+        )
+        transitions.set(
+            "next", TensorDict({obs_key: obs.narrow(dim, 1, horizon), **context}, steps)
+        )
+        return self.task_outputs(transitions)
+
+    def _model_steps(self, state, sequences, horizon):
+        # precomputed sequences: the model alone, on tensors
+        obs = state.get(self.observation_key)
+        member = state.get(self.member_key, None) if self.uses_members else None
+        dim = state.batch_dims
+        observations, taken = [obs], []
+        for t in range(horizon):
+            action = sequences.select(dim, t)
+            obs = self.predict_tensors(obs, action, member)
+            observations.append(obs)
+            taken.append(action)
+        return observations, taken
+
+    def _policy_steps(self, state, action_fn, horizon, carried):
+        # actions from a function of the state (a policy): one small tensordict per step
+        obs_key = self.observation_key
+        observations, taken = [state.get(obs_key)], []
+        for t in range(horizon):
+            action = action_fn(t, state)
+            state.set(self.action_key, action)
+            taken.append(action)
+            next_obs = self.predict_next(state)
+            state = state.select(*carried).set(obs_key, next_obs)
+            observations.append(next_obs)
+        return observations, taken
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size

@@ -13,7 +13,13 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_safe.planners.imagination import imagine, rank_safe_first
-from torchrl_safe.planners.random_shooting import expand_candidates, positive_int
+from torchrl_safe.planners.random_shooting import (
+    PLAN_ENTRIES,
+    expand_candidates,
+    plan_out_keys,
+    positive_int,
+    take_candidate,
+)
 
 __all__ = ["ChoicePlanner"]
 
@@ -31,9 +37,11 @@ class ChoicePlanner(MPCPlannerBase):
     always SAFE) when ``include_constant=True``, so that sticking to one sub-policy is always
     among the options.
 
-    The output tensordict gets ``action`` and ``choice`` (int64, shape ``[*B]``); the best
-    choice sequence, its actions, return and smallest predicted constraint distance are kept
-    in :attr:`last_plan`.
+    The output tensordict gets ``action`` and ``choice`` (int64, shape ``[*B]``), and under
+    ``plan_key`` the plan, as :class:`~torchrl_safe.planners.RandomShootingPlanner` writes it
+    (``("plan", "actions")``, ``"return"``, ``"min_distance"``, ``"observations"``) plus
+    ``("plan", "choices")`` ``[*B, k]``, the best choice sequence. :meth:`plan` returns these
+    entries without writing anything.
 
     Args:
         env (EnvBase): a batch-unlocked env to plan in, usually a transformed
@@ -49,8 +57,10 @@ class ChoicePlanner(MPCPlannerBase):
         include_constant (bool): include the ``P`` constant sequences. Default ``True``.
         deterministic_policies (bool): run the sub-policies under
             ``ExplorationType.DETERMINISTIC`` while planning. Default ``True``.
-        action_key, reward_key, done_key, distance_key, safety_margin: as in
-            :class:`~torchrl_safe.planners.RandomShootingPlanner`.
+        action_key, reward_key, done_key, distance_key, safety_margin, plan_key: as in
+            :class:`~torchrl_safe.planners.RandomShootingPlanner` (``reward_key`` is the
+            reward's key in the env's step output, ``("next", "reward")``, as in TorchRL's
+            ``CEMPlanner``).
 
     Reference: Algorithm 3 (lines 17-25) and section 4.4.3 of the thesis.
 
@@ -66,8 +76,10 @@ class ChoicePlanner(MPCPlannerBase):
         >>> safe = TensorDictModule(torch.nn.Linear(8, 2), ["observation"], ["action"])
         >>> planner = ChoicePlanner(model_env, [free, safe], planning_horizon=5, num_candidates=64)
         >>> td = planner(real.reset())
-        >>> td["choice"].item() in (0, 1), td["action"].shape
-        (True, torch.Size([2]))
+        >>> td["choice"].item() in (0, 1), td["action"].shape, td["plan", "choices"].shape
+        (True, torch.Size([2]), torch.Size([5]))
+        >>> bool(td["plan", "choices"][0] == td["choice"])
+        True
     """
 
     def __init__(
@@ -81,10 +93,11 @@ class ChoicePlanner(MPCPlannerBase):
         include_constant: bool = True,
         deterministic_policies: bool = True,
         action_key: NestedKey = "action",
-        reward_key: NestedKey = "reward",
-        done_key: NestedKey = "done",
-        distance_key: NestedKey | None = "constraint_distance",
+        reward_key: NestedKey = ("next", "reward"),
+        done_key: NestedKey = ("next", "done"),
+        distance_key: NestedKey | None = ("next", "constraint_distance"),
         safety_margin: float | None = None,
+        plan_key: NestedKey = "plan",
     ):
         super().__init__(env, action_key=action_key)
         policies = list(policies)
@@ -108,8 +121,9 @@ class ChoicePlanner(MPCPlannerBase):
         if safety_margin is not None and not safety_margin >= 0:
             raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
         self.safety_margin = safety_margin
-        self.out_keys = [*self.out_keys, choice_key]
-        self.last_plan: TensorDictBase | None = None
+        self.plan_key = plan_key
+        plan_keys = plan_out_keys(plan_key, (*PLAN_ENTRIES, "choices"))
+        self.out_keys = [*self.out_keys, choice_key, *plan_keys]
 
     def _sample_choices(self, batch: torch.Size, device) -> torch.Tensor:
         p, m, k = len(self.policies), self.num_candidates, self.planning_horizon
@@ -131,7 +145,10 @@ class ChoicePlanner(MPCPlannerBase):
                 actions.append(policy(sub).get(self.action_key))
         return torch.stack(actions, dim=state.batch_dims)
 
-    def planning(self, td: TensorDictBase) -> torch.Tensor:
+    def plan(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The best choice sequence from the states of ``tensordict`` (batch ``[*B]``), which
+        is not modified: a tensordict ``[*B]`` with the entries listed in the class doc."""
+        td = tensordict
         batch = td.batch_size
         action_dims = len(self.action_spec.shape)
         with torch.no_grad():
@@ -161,31 +178,31 @@ class ChoicePlanner(MPCPlannerBase):
             best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
             pick = best.reshape(*batch, 1, 1)
             best_choices = choices.gather(len(batch), pick.expand(*batch, 1, self.planning_horizon))
-            best_choices = best_choices.squeeze(len(batch))
-            actions = imagined.actions
-            index = pick.reshape(*batch, 1, 1, *(1,) * action_dims).expand(
-                *batch, 1, *actions.shape[len(batch) + 1 :]
+            plan = TensorDict(
+                {
+                    "choices": best_choices.squeeze(len(batch)),
+                    "actions": take_candidate(imagined.actions, best, len(batch)),
+                    "return": returns.gather(-1, best.unsqueeze(-1)).squeeze(-1),
+                },
+                batch,
             )
-            plan = actions.gather(len(batch), index).squeeze(len(batch))
-            best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)
             if distance is None:
-                min_distance = torch.full_like(best_return, torch.inf)
+                plan.set("min_distance", torch.full_like(plan.get("return"), torch.inf))
             else:
-                min_distance = distance.gather(-1, best.unsqueeze(-1)).squeeze(-1)
-        self.last_plan = TensorDict(
-            {
-                "plan_choices": best_choices,
-                "plan_actions": plan,
-                "plan_return": best_return,
-                "plan_min_distance": min_distance,
-            },
-            batch,
-        )
-        return plan[..., 0, :]
+                plan.set("min_distance", distance.gather(-1, best.unsqueeze(-1)).squeeze(-1))
+            if imagined.observations is not None:
+                plan.set("observations", take_candidate(imagined.observations, best, len(batch)))
+        return plan
+
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        """The first action of the best plan (``MPCPlannerBase``'s interface)."""
+        return self.plan(td).get("actions").select(td.batch_dims, 0)
 
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs):
-        action = self.action_spec.project(self.planning(tensordict))
+        plan = self.plan(tensordict)
+        first = tensordict.batch_dims
+        action = self.action_spec.project(plan.get("actions").select(first, 0))
         out = tensordict if tensordict_out is None else tensordict_out
         out.set(self.action_key, action)
-        out.set(self.choice_key, self.last_plan["plan_choices"][..., 0])
-        return out
+        out.set(self.choice_key, plan.get("choices").select(first, 0))
+        return out.set(self.plan_key, plan)

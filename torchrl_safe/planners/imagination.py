@@ -1,21 +1,25 @@
-"""Imagined rollouts on a model env without the per-step machinery of ``EnvBase.rollout``.
+"""Imagined rollouts on a model env, as one ``[*B, k]`` transition tensordict.
 
-``EnvBase.step`` re-checks specs, completes done flags and copies the step into a ``"next"``
-sub-tensordict; ``rollout`` then stacks a whole tensordict per step. A planner needs none of
-that: it needs the summed reward, the done flags and (for safety) the constraint distance of
-``N x k`` imagined steps. :func:`imagine` has two ways to get them, with the same results:
+A planner needs the rewards, done flags and (for safety) constraint distances of ``B x k``
+imagined steps, not ``EnvBase.rollout``'s per-step machinery. :func:`imagine_transitions`
+gets them in one of two ways, with the same values:
 
-* **batched** (used when it applies): the dynamics model is stepped ``k`` times on tensors
-  alone; then the task's reward and termination and every transform of the env run *once*
-  on the ``[N, k]`` tensordict of all imagined transitions. This is exact for a
-  :class:`~torchrl_safe.envs.LearnedModelEnv` whose transforms are point-wise in time, i.e.
-  use TorchRL's default ``Transform._step`` (``_call`` on the next state, as
-  ``ConstraintDistance`` and ``PotentialFieldReward`` do) and transform no inputs. The
-  per-step cost is then the model's forward pass and little else.
-* **step by step** otherwise (a transform with its own ``_step``, such as the stateful
-  ``ViolationCounter``, or any other env): the env's own ``_step`` is called each step (for a
-  :class:`~torchrl.envs.TransformedEnv`, the base env's step followed by every transform's
-  ``_step``, exactly as ``env.step`` does) and only the needed tensors are kept.
+* **batched**, when the base env implements the public batched-imagination hook
+  (:class:`~torchrl_safe.envs.learned_model_env.BatchedImagination`, as
+  :class:`~torchrl_safe.envs.LearnedModelEnv` does) and every transform over it declares that
+  it is point-wise in time (:data:`~torchrl_safe.envs.learned_model_env.POINTWISE_IN_TIME`, as
+  ``ConstraintDistance`` and ``PotentialFieldReward`` do): the env's
+  :meth:`~torchrl_safe.envs.LearnedModelEnv.imagine_transitions` steps the model ``k`` times
+  and fills in the task's reward and termination for all steps at once; then each transform's
+  public ``forward`` runs once on the ``[*B, k]`` transitions.
+* **step by step** otherwise (a stateful transform such as ``ViolationCounter``, or any other
+  env, e.g. another ``ModelBasedEnvBase``): the public ``env.step`` and
+  :func:`~torchrl.envs.utils.step_mdp`, ``k`` times, and the steps stacked along a new last
+  batch dim, as ``env.rollout`` stacks them.
+
+Keys are read from the transitions as TorchRL's ``CEMPlanner`` reads its rollout: the reward
+is ``("next", "reward")``, the done flag ``("next", "done")``, the distance
+``("next", "constraint_distance")``.
 """
 
 from __future__ import annotations
@@ -23,28 +27,74 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase, Transform, TransformedEnv
 from torchrl.envs.transforms import Compose
+from torchrl.envs.utils import step_mdp
 
-from torchrl_safe.envs import LearnedModelEnv
+from torchrl_safe.envs.learned_model_env import BatchedImagination, is_pointwise_in_time
 
-__all__ = ["imagine", "Imagined", "mask_after_done", "pointwise_model_env", "rank_safe_first"]
+__all__ = [
+    "imagine",
+    "imagine_transitions",
+    "Imagined",
+    "mask_after_done",
+    "pointwise_model_env",
+    "rank_safe_first",
+]
 
-ActionFn = Callable[[int, TensorDictBase], torch.Tensor] | torch.Tensor
+ActionFn = Callable[[int, TensorDictBase], torch.Tensor]
+
+
+def _read(transitions: TensorDictBase, key: NestedKey, name: str) -> torch.Tensor:
+    value = transitions.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{name}={key!r} is not in the imagined transitions; it is a key of the "
+            "transition tensordict (as in TorchRL's CEMPlanner), e.g. ('next', 'reward'). "
+            f"The transitions hold {list(transitions.keys(True, True))}."
+        )
+    return value
+
+
+def _scalar_per_step(value: torch.Tensor, batch_dims: int) -> torch.Tensor:
+    # rewards and done flags are [*B, k, 1]; distances [*B, k]: bring all to [*B, k]
+    return value.reshape(*value.shape[:batch_dims], -1)[..., 0]
 
 
 class Imagined:
-    """Per-step tensors of an imagined rollout, each of shape ``[*batch, horizon, ...]``."""
+    """Per-step tensors of an imagined rollout, each ``[*B, k, ...]``, and its transitions.
 
-    def __init__(self, actions, rewards, dones, distances, extras, observations=None):
-        self.observations = observations  # the predicted next observations
-        self.actions = actions
-        self.rewards = rewards
-        self.dones = dones
-        self.distances = distances
-        self.extras = extras
+    Args:
+        transitions (TensorDictBase): the ``[*B, k]`` output of :func:`imagine_transitions`.
+
+    Keyword Args:
+        action_key, reward_key, done_key (NestedKey): keys of ``transitions``.
+        distance_key (NestedKey): the constraint distance; ``None``, or absent from the
+            transitions, leaves :attr:`distances` ``None``.
+        observation_key (NestedKey): the predicted next observation; :attr:`observations` is
+            ``None`` where it is absent.
+    """
+
+    def __init__(
+        self,
+        transitions: TensorDictBase,
+        *,
+        action_key: NestedKey = "action",
+        reward_key: NestedKey = ("next", "reward"),
+        done_key: NestedKey = ("next", "done"),
+        distance_key: NestedKey | None = ("next", "constraint_distance"),
+        observation_key: NestedKey = ("next", "observation"),
+    ):
+        dims = transitions.batch_dims
+        self.transitions = transitions
+        self.actions = _read(transitions, action_key, "action_key")
+        self.rewards = _scalar_per_step(_read(transitions, reward_key, "reward_key"), dims)
+        self.dones = _scalar_per_step(_read(transitions, done_key, "done_key"), dims)
+        distance = None if distance_key is None else transitions.get(distance_key, None)
+        self.distances = None if distance is None else _scalar_per_step(distance, dims)
+        self.observations = transitions.get(observation_key, None)
 
     def returns(self) -> torch.Tensor:
         """Summed reward per trajectory, ignoring rewards after the first ``done``."""
@@ -83,196 +133,136 @@ def mask_after_done(values: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:
     return torch.where(already_done, torch.zeros_like(values), values)
 
 
-def _scalar_per_step(value: torch.Tensor, batch_dims: int) -> torch.Tensor:
-    # rewards and done flags are [*B, 1]; distances [*B]: bring all to [*B]
-    return value.reshape(*value.shape[:batch_dims], -1)[..., 0]
-
-
 def _leaf_transforms(transform: Transform) -> list[Transform]:
     if isinstance(transform, Compose):
         return [leaf for t in transform.transforms for leaf in _leaf_transforms(t)]
     return [transform]
 
 
-def pointwise_model_env(env: EnvBase):
-    """``(model_env, transforms)`` if ``env`` can be imagined in batch (see the module doc),
-    else ``None``."""
+def pointwise_model_env(env: EnvBase) -> tuple[BatchedImagination, list[Transform]] | None:
+    """``(base_env, transforms)`` if ``env`` can be imagined in batch, else ``None``.
+
+    That is: ``env`` is a :class:`~torchrl_safe.envs.learned_model_env.BatchedImagination`
+    env, or a (nested) ``TransformedEnv`` over one whose every transform is point-wise in time
+    (:func:`~torchrl_safe.envs.learned_model_env.is_pointwise_in_time`). ``transforms`` are
+    in the order the env applies them.
+    """
     transforms: list[Transform] = []
     while isinstance(env, TransformedEnv):
         transforms = _leaf_transforms(env.transform) + transforms
         env = env.base_env
-    if not isinstance(env, LearnedModelEnv):
+    if not isinstance(env, BatchedImagination):
         return None
-    for t in transforms:
-        if type(t)._step is not Transform._step or list(getattr(t, "in_keys_inv", []) or []):
-            return None
+    if not all(is_pointwise_in_time(t) for t in transforms):
+        return None
     return env, transforms
+
+
+def imagine_transitions(
+    env: EnvBase,
+    start: TensorDictBase,
+    horizon: int,
+    actions: torch.Tensor | ActionFn,
+    *,
+    action_key: NestedKey = "action",
+) -> TensorDictBase:
+    """Rolls ``start`` (a batch of states ``[*B]``) ``horizon`` steps through ``env``.
+
+    Returns the ``[*B, k]`` transition tensordict (states and actions at the root, what the
+    env's step returned in ``"next"``), batched or step by step (see the module doc); the two
+    give the same values. All trajectories run the full horizon, past a predicted ``done``.
+
+    Args:
+        env (EnvBase): a batch-unlocked env, usually a (transformed)
+            :class:`~torchrl_safe.envs.LearnedModelEnv`.
+        start (TensorDictBase): the states to start from, batch ``[*B]``. Not modified.
+        horizon (int): the number of imagined steps ``k``.
+        actions (Tensor or callable): the action sequences ``[*B, k, *action_shape]``, or
+            ``(t, state) -> action [*B, *action_shape]``, ``state`` holding the current
+            (predicted) state; a policy reads it.
+
+    Keyword Args:
+        action_key (NestedKey): where the step-by-step path writes the action.
+    """
+    parts = pointwise_model_env(env)
+    if parts is not None:
+        base, transforms = parts
+        transitions = base.imagine_transitions(start, actions, horizon=horizon)
+        for transform in transforms:  # each transform's step, for all k steps at once
+            transitions = transform(transitions)
+        return transitions
+    return _step_by_step(env, start, horizon, actions, action_key)
+
+
+def _step_by_step(env, start, horizon, actions, action_key) -> TensorDictBase:
+    dim = start.batch_dims
+    if isinstance(actions, torch.Tensor):
+        sequences = actions
+
+        def actions(t, _):
+            return sequences.select(dim, t)
+
+    td = start.copy()  # the caller's tensordict gets no action
+    steps = []
+    for t in range(horizon):
+        td.set(action_key, actions(t, td))
+        td = env.step(td)
+        steps.append(td)
+        td = step_mdp(td, keep_other=True, exclude_action=True)
+    # the root of the first step holds what the caller gave, later ones what the env returned:
+    # keep the entries all steps share
+    shared = set.intersection(*(set(s.exclude("next").keys(True, True)) for s in steps))
+    keys = [k for k in steps[0].exclude("next").keys(True, True) if k in shared]
+    return torch.stack([s.select(*keys, "next") for s in steps], dim=dim)
 
 
 def imagine(
     env: EnvBase,
     start: TensorDictBase,
     horizon: int,
-    action_fn: ActionFn,
+    actions: torch.Tensor | ActionFn,
     *,
     action_key: NestedKey = "action",
-    reward_key: NestedKey = "reward",
-    done_key: NestedKey = "done",
-    distance_key: NestedKey | None = "constraint_distance",
-    extra_fn: Callable[[int, TensorDictBase], torch.Tensor] | None = None,
+    reward_key: NestedKey = ("next", "reward"),
+    done_key: NestedKey = ("next", "done"),
+    distance_key: NestedKey | None = ("next", "constraint_distance"),
+    observation_key: NestedKey = ("next", "observation"),
 ) -> Imagined:
-    """Rolls ``start`` (a batch of states) ``horizon`` steps through ``env``.
-
-    ``action_fn(t, td)`` gives the action of step ``t`` from the current state tensordict (a
-    policy reads ``td``); precomputed sequences are given as a tensor ``[*B, k, *A]`` instead,
-    which lets the batched path step the model on tensors alone. All trajectories run
-    the full horizon; :meth:`Imagined.returns` masks what follows a predicted ``done``.
+    """:func:`imagine_transitions`, read into per-step tensors (:class:`Imagined`).
 
     Args:
-        env (EnvBase): a batch-unlocked env, usually a (transformed)
-            :class:`~torchrl_safe.envs.LearnedModelEnv`.
-        start (TensorDictBase): the states to start from, batch ``[*B]``.
-        horizon (int): number of imagined steps ``k``.
-        action_fn (callable or Tensor): ``(t, td) -> action`` of shape ``[*B, *action_shape]``,
-            or the action sequences ``[*B, k, *action_shape]``.
+        env, start, horizon, actions: as in :func:`imagine_transitions`.
 
     Keyword Args:
-        action_key, reward_key, done_key: the env's keys.
+        action_key (NestedKey): the env's action.
+        reward_key, done_key (NestedKey): keys of the transitions, as ``CEMPlanner``'s
+            ``reward_key``. Defaults ``("next", "reward")``, ``("next", "done")``.
         distance_key (NestedKey): the constraint distance written by the env or a transform;
-            ``None`` (or absent from the env's output) to skip it.
-        extra_fn (callable): ``(t, td) -> tensor`` recorded per step (e.g. a choice).
+            ``None`` (or absent from the transitions) to skip it.
+        observation_key (NestedKey): the predicted next observation.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> from torchrl_safe.transforms import ConstraintDistance
+        >>> real = make_env("reacher", seed=0)
+        >>> env = TransformedEnv(
+        ...     LearnedModelEnv(DynamicsModel(8, 2, hidden_sizes=(32,)), real, task="reacher"),
+        ...     ConstraintDistance(make_constraint("reacher")),
+        ... )
+        >>> start = real.reset().expand(10).clone()
+        >>> imagined = imagine(env, start, 4, env.action_spec.rand((10, 4)))
+        >>> imagined.returns().shape, imagined.min_distance().shape
+        (torch.Size([10]), torch.Size([10]))
     """
-    batched = pointwise_model_env(env)
-    if batched is not None:
-        return _imagine_batched(
-            *batched,
-            start,
-            horizon,
-            action_fn,
-            action_key=action_key,
-            reward_key=reward_key,
-            done_key=done_key,
-            distance_key=distance_key,
-            extra_fn=extra_fn,
-        )
-    if isinstance(action_fn, torch.Tensor):
-        sequences = action_fn
-
-        def action_fn(t, _):
-            return sequences[..., t, :]
-
-    batch_dims = start.batch_dims
-    td = start
-    actions, rewards, dones, distances, extras, observations = [], [], [], [], [], []
-    for t in range(horizon):
-        action = action_fn(t, td)
-        td = td.set(action_key, action)
-        if extra_fn is not None:
-            extras.append(extra_fn(t, td))
-        actions.append(action)
-        next_td = env._step(td)
-        observations.append(next_td.get("observation", None))
-        rewards.append(_scalar_per_step(next_td.get(reward_key), batch_dims))
-        dones.append(_scalar_per_step(next_td.get(done_key), batch_dims))
-        if distance_key is not None:
-            distance = next_td.get(distance_key, None)
-            if distance is not None:
-                distances.append(_scalar_per_step(distance, batch_dims))
-        td = next_td
-    stack = lambda xs: torch.stack(xs, dim=batch_dims) if xs else None  # noqa: E731
+    transitions = imagine_transitions(env, start, horizon, actions, action_key=action_key)
     return Imagined(
-        actions=stack(actions),
-        rewards=stack(rewards),
-        dones=stack(dones),
-        distances=stack(distances) if len(distances) == horizon else None,
-        extras=stack(extras),
-        observations=stack(observations) if all(o is not None for o in observations) else None,
-    )
-
-
-def _model_steps(model_env, state, sequences, horizon):
-    """Precomputed action sequences: the model alone, on tensors. Returns k + 1 observations."""
-    obs = state.get(model_env.observation_key)
-    member = state.get(model_env.member_key, None) if model_env.uses_members else None
-    observations, actions = [obs], []
-    for t in range(horizon):
-        action = sequences[..., t, :]
-        obs = model_env.predict_tensors(obs, action, member)
-        observations.append(obs)
-        actions.append(action)
-    return observations, actions, []
-
-
-def _policy_steps(model_env, state, action_fn, horizon, carried, action_key, extra_fn):
-    """Actions from a function of the state (a policy): one small tensordict per step."""
-    if isinstance(action_fn, torch.Tensor):
-        sequences = action_fn
-
-        def action_fn(t, _):
-            return sequences[..., t, :]
-
-    obs_key = model_env.observation_key
-    observations, actions, extras = [state.get(obs_key)], [], []
-    for t in range(horizon):
-        action = action_fn(t, state)
-        state.set(action_key, action)
-        if extra_fn is not None:
-            extras.append(extra_fn(t, state))
-        actions.append(action)
-        next_obs = model_env.predict_next(state)
-        state = state.select(*carried).set(obs_key, next_obs)
-        observations.append(next_obs)
-    return observations, actions, extras
-
-
-def _imagine_batched(
-    model_env,
-    transforms,
-    start: TensorDictBase,
-    horizon: int,
-    action_fn: ActionFn,
-    *,
-    action_key,
-    reward_key,
-    done_key,
-    distance_key,
-    extra_fn,
-) -> Imagined:
-    batch = start.batch_size
-    obs_key = model_env.observation_key
-    carried = [k for k in model_env.state_keys[1:] if k in start.keys(True)]
-    if model_env.uses_members and model_env.member_key in start.keys():
-        carried.append(model_env.member_key)
-    state = start.select(obs_key, *carried)
-    if isinstance(action_fn, torch.Tensor) and extra_fn is None:
-        observations, actions, extras = _model_steps(model_env, state, action_fn, horizon)
-    else:
-        observations, actions, extras = _policy_steps(
-            model_env, state, action_fn, horizon, carried, action_key, extra_fn
-        )
-    dim = len(batch)
-    obs = torch.stack(observations, dim=dim)  # [*B, k + 1, obs]
-    steps = torch.Size([*batch, horizon])
-    context = {
-        k: start.get(k).unsqueeze(dim).expand(*steps, *start.get(k).shape[dim:]) for k in carried
-    }
-    traj = TensorDict(
-        {obs_key: obs.narrow(dim, 0, horizon), action_key: torch.stack(actions, dim), **context},
-        steps,
-    )
-    traj.set("next", TensorDict({obs_key: obs.narrow(dim, 1, horizon), **context}, steps))
-    model_env.task_outputs(traj)
-    next_td = traj.get("next")
-    for t in transforms:  # what each transform's default _step does, for all steps at once
-        next_td = t._call(next_td)
-    rewards = _scalar_per_step(next_td.get(reward_key), dim + 1)
-    dones = _scalar_per_step(next_td.get(done_key), dim + 1)
-    distance = next_td.get(distance_key, None) if distance_key is not None else None
-    return Imagined(
-        actions=traj.get(action_key),
-        rewards=rewards,
-        dones=dones,
-        distances=None if distance is None else _scalar_per_step(distance, dim + 1),
-        extras=torch.stack(extras, dim) if extras else None,
-        observations=obs.narrow(dim, 1, horizon),
+        transitions,
+        action_key=action_key,
+        reward_key=reward_key,
+        done_key=done_key,
+        distance_key=distance_key,
+        observation_key=observation_key,
     )

@@ -12,7 +12,10 @@ from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_safe.planners.imagination import Imagined, imagine, rank_safe_first
 
-__all__ = ["RandomShootingPlanner", "expand_candidates", "positive_int"]
+__all__ = ["RandomShootingPlanner", "expand_candidates", "positive_int", "PLAN_ENTRIES"]
+
+#: the entries a planner writes under its ``plan_key`` (the package's data contract).
+PLAN_ENTRIES = ("actions", "return", "min_distance", "observations")
 
 
 def positive_int(name: str, value) -> int:
@@ -39,7 +42,12 @@ def expand_candidates(
     return out
 
 
-def _take(values: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
+def plan_out_keys(plan_key: NestedKey, entries) -> list[NestedKey]:
+    prefix = (plan_key,) if isinstance(plan_key, str) else tuple(plan_key)
+    return [(*prefix, entry) for entry in entries]
+
+
+def take_candidate(values: torch.Tensor, index: torch.Tensor, dim: int) -> torch.Tensor:
     """``values[..., index, ...]`` along ``dim`` (the candidate dim), one index per batch."""
     shape = index.shape + (1,) * (values.dim() - index.dim())
     index = index.reshape(shape).expand(*index.shape, 1, *values.shape[dim + 1 :])
@@ -62,10 +70,15 @@ class RandomShootingPlanner(MPCPlannerBase):
     (:class:`~torchrl_safe.transforms.PotentialFieldReward`) on the model env this is the
     safeguarding expert of Step II.
 
-    The best plan, its predicted return and its smallest predicted constraint distance are kept
-    in :attr:`last_plan` (and written to the output tensordict when ``write_plan=True``), so a
-    caller can execute the plan open loop while it is predicted safe for all its steps
-    (section 4.4.2).
+    The plan is written to the output tensordict under ``plan_key`` (the package's data
+    contract): ``("plan", "actions")`` ``[*B, k, *A]``, the best sequence;
+    ``("plan", "return")`` ``[*B]``, its predicted return; ``("plan", "min_distance")``
+    ``[*B]``, its smallest predicted constraint distance (``inf`` without a distance); and
+    ``("plan", "observations")`` ``[*B, k, *obs]``, the states it is predicted to visit. Open-loop
+    execution (:class:`~torchrl_safe.planners.OpenLoopPlanner`) and safety gates
+    (:class:`~torchrl_safe.planners.FallbackPlanner`) read them there, so a caller can
+    execute a plan open loop while it is predicted safe for all its steps (section 4.4.2).
+    :meth:`plan` returns the same entries without writing anything.
 
     With an ensemble model (``ensemble_members=E > 1`` and a
     :class:`~torchrl_safe.envs.LearnedModelEnv` in ``"per_trajectory"`` mode) every candidate is
@@ -75,7 +88,7 @@ class RandomShootingPlanner(MPCPlannerBase):
 
     The imagined steps skip ``EnvBase.step``'s bookkeeping but not its semantics: the model,
     the task's reward and termination and every transform on the env run as in ``env.step``
-    (see :func:`~torchrl_safe.planners.imagine`).
+    (see :func:`~torchrl_safe.planners.imagine_transitions`).
 
     Args:
         env (EnvBase): a batch-unlocked env to plan in, usually a transformed
@@ -92,15 +105,18 @@ class RandomShootingPlanner(MPCPlannerBase):
             others are uniform sequences. Default 1.
         ensemble_members (int): members to roll every candidate through. Default 1.
         pessimistic (bool): rank by the worst member (see above). Default ``False``.
-        action_key, reward_key, done_key (NestedKey): the env's keys.
-        distance_key (NestedKey): the constraint distance on the env's output (written by a
-            :class:`~torchrl_safe.transforms.ConstraintDistance`); ``None`` to ignore safety.
+        action_key (NestedKey): the env's action. Default ``"action"``.
+        reward_key (NestedKey): the reward's key in the imagined transitions (the env's step
+            output), as in TorchRL's ``CEMPlanner``. Default ``("next", "reward")``.
+        done_key (NestedKey): the done flag, likewise. Default ``("next", "done")``.
+        distance_key (NestedKey): the constraint distance, likewise (written by a
+            :class:`~torchrl_safe.transforms.ConstraintDistance` on the env);
+            ``None`` to ignore safety. Default ``("next", "constraint_distance")``.
         safety_margin (float): if given, every candidate whose smallest predicted distance
             stays above it is ranked above every candidate that does not (by return within
             each group): a predicted-unsafe plan is chosen only when no plan is predicted
             safe. Default ``None`` (rank by return alone).
-        write_plan (bool): also write ``plan_actions`` ``[*B, k, *A]``, ``plan_return`` and
-            ``plan_min_distance`` ``[*B]`` to the output tensordict. Default ``False``.
+        plan_key (NestedKey): where the plan's entries are written. Default ``"plan"``.
 
     Reference: Algorithm 3 (lines 5-13) and section 4.4.2 of the thesis.
 
@@ -118,8 +134,10 @@ class RandomShootingPlanner(MPCPlannerBase):
         >>> model_env = model_env.append_transform(PotentialFieldReward(coef=1e-4))
         >>> planner = RandomShootingPlanner(model_env, planning_horizon=5, num_candidates=100)
         >>> td = planner(real.reset())
-        >>> td["action"].shape, planner.last_plan["plan_actions"].shape
+        >>> td["action"].shape, td["plan", "actions"].shape
         (torch.Size([2]), torch.Size([5, 2]))
+        >>> bool(planner.action_spec.is_in(td["action"]))
+        True
     """
 
     def __init__(
@@ -134,11 +152,11 @@ class RandomShootingPlanner(MPCPlannerBase):
         ensemble_members: int = 1,
         pessimistic: bool = False,
         action_key: NestedKey = "action",
-        reward_key: NestedKey = "reward",
-        done_key: NestedKey = "done",
-        distance_key: NestedKey | None = "constraint_distance",
+        reward_key: NestedKey = ("next", "reward"),
+        done_key: NestedKey = ("next", "done"),
+        distance_key: NestedKey | None = ("next", "constraint_distance"),
         safety_margin: float | None = None,
-        write_plan: bool = False,
+        plan_key: NestedKey = "plan",
     ):
         super().__init__(env, action_key=action_key)
         self.planning_horizon = positive_int("planning_horizon", planning_horizon)
@@ -159,10 +177,8 @@ class RandomShootingPlanner(MPCPlannerBase):
         if safety_margin is not None and not safety_margin >= 0:
             raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
         self.safety_margin = safety_margin
-        self.write_plan = bool(write_plan)
-        self.last_plan: TensorDictBase | None = None
-        if write_plan:
-            self.out_keys = [*self.out_keys, "plan_actions", "plan_return", "plan_min_distance"]
+        self.plan_key = plan_key
+        self.out_keys = [*self.out_keys, *plan_out_keys(plan_key, PLAN_ENTRIES)]
 
     # -- candidate actions ------------------------------------------------------------------
     def _sample_actions(self, batch: torch.Size) -> torch.Tensor:
@@ -231,31 +247,36 @@ class RandomShootingPlanner(MPCPlannerBase):
                 observations = observations.unflatten(len(batch), (members, n)).mean(len(batch))
         return returns, distance, actions, observations
 
-    def planning(self, td: TensorDictBase) -> torch.Tensor:
-        batch = td.batch_size
+    def plan(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The best plan from the states of ``tensordict`` (batch ``[*B]``), which is not
+        modified: a tensordict ``[*B]`` with the entries listed in the class doc."""
+        batch = tensordict.batch_size
         with torch.no_grad():
-            imagined = self._imagine(td)
+            imagined = self._imagine(tensordict)
             returns, distance, actions, observations = self._score(imagined, batch)
             best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
-            plan = _take(actions, best, len(batch))
-            predicted = None if observations is None else _take(observations, best, len(batch))
-            best_return = returns.gather(-1, best.unsqueeze(-1)).squeeze(-1)
+            plan = TensorDict(
+                {
+                    "actions": take_candidate(actions, best, len(batch)),
+                    "return": returns.gather(-1, best.unsqueeze(-1)).squeeze(-1),
+                },
+                batch,
+            )
             if distance is None:
-                min_distance = torch.full_like(best_return, torch.inf)
+                plan.set("min_distance", torch.full_like(plan.get("return"), torch.inf))
             else:
-                min_distance = distance.gather(-1, best.unsqueeze(-1)).squeeze(-1)
-        self.last_plan = TensorDict(
-            {"plan_actions": plan, "plan_return": best_return, "plan_min_distance": min_distance},
-            batch,
-        )
-        if predicted is not None:
-            self.last_plan.set("plan_observations", predicted)
-        return plan[..., 0, :]
+                plan.set("min_distance", distance.gather(-1, best.unsqueeze(-1)).squeeze(-1))
+            if observations is not None:
+                plan.set("observations", take_candidate(observations, best, len(batch)))
+        return plan
+
+    def planning(self, td: TensorDictBase) -> torch.Tensor:
+        """The first action of the best plan (``MPCPlannerBase``'s interface)."""
+        return self.plan(td).get("actions").select(td.batch_dims, 0)
 
     def forward(self, tensordict: TensorDictBase, tensordict_out=None, **kwargs):
-        action = self.action_spec.project(self.planning(tensordict))
+        plan = self.plan(tensordict)
+        action = self.action_spec.project(plan.get("actions").select(tensordict.batch_dims, 0))
         out = tensordict if tensordict_out is None else tensordict_out
         out.set(self.action_key, action)
-        if self.write_plan:
-            out.update(self.last_plan)
-        return out
+        return out.set(self.plan_key, plan)

@@ -1,4 +1,10 @@
-"""What runs in the real env must be predicted safe: a safety check and open-loop execution."""
+"""What runs in the real env must be predicted safe: a model-based safety check, open-loop
+execution of a predicted-safe plan, and a planner gated by the safety of its plan.
+
+All read a plan from the tensordict, under the keys the planners write (``("plan",
+"actions")``, ``("plan", "min_distance")``, ``("plan", "observations")``). The policies that
+gate one action by another and the mixture's choice labels live in :mod:`torchrl_safe.actors`.
+"""
 
 from __future__ import annotations
 
@@ -8,15 +14,12 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_safe.planners.imagination import imagine
-from torchrl_safe.planners.random_shooting import (
-    RandomShootingPlanner,
-    expand_candidates,
-    positive_int,
-)
+from torchrl_safe.planners.random_shooting import expand_candidates, positive_int
 
-__all__ = ["PredictedSafety", "OpenLoopPlanner", "ShieldedPolicy", "FallbackPlanner"]
+__all__ = ["PredictedSafety", "OpenLoopPlanner", "FallbackPlanner"]
 
 
 class PredictedSafety:
@@ -31,8 +34,10 @@ class PredictedSafety:
 
         \\text{safe}(s_t, a_t) = \\min_{1 \\le i \\le k} d(\\hat s_{t+i}) > \\text{margin}.
 
-    This is the test DAgger applies to a learner's action before executing it (section 4.4.2:
-    what runs in the real env must be predicted safe).
+    This is the test DAgger applies to a learner's action before executing it, and the one a
+    :class:`~torchrl_safe.actors.ShieldedPolicy` gates with (section 4.4.2: what runs in the
+    real env must be predicted safe). It stays with the planners because it is a model-based
+    check: it imagines, as they do (:func:`~torchrl_safe.planners.imagine_transitions`).
 
     Args:
         env (EnvBase): the model env, with a ``constraint_distance`` written on its states.
@@ -41,10 +46,33 @@ class PredictedSafety:
         margin (float): the distance a prediction must keep. Default 0.
 
     Keyword Args:
-        action_key, distance_key (NestedKey): the keys.
+        action_key (NestedKey): the proposed action. Default ``"action"``.
+        distance_key (NestedKey): the distance's key in the imagined transitions (the env's
+            step output), as the planners' ``distance_key``. Default
+            ``("next", "constraint_distance")``.
 
     Returns (on call):
         a bool tensor of the tensordict's batch shape.
+
+    Reference: section 4.4.2 and Algorithm 3 (line 12) of the thesis.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> from torchrl_safe.transforms import ConstraintDistance
+        >>> real = make_env("reacher", seed=0)
+        >>> model_env = TransformedEnv(
+        ...     LearnedModelEnv(DynamicsModel(8, 2, hidden_sizes=(32,)), real, task="reacher"),
+        ...     ConstraintDistance(make_constraint("reacher")),
+        ... )
+        >>> policy = TensorDictModule(torch.nn.Linear(8, 2), ["observation"], ["action"])
+        >>> check = PredictedSafety(model_env, policy, horizon=5)
+        >>> td = policy(real.reset())
+        >>> check(td).shape, check(td).dtype
+        (torch.Size([]), torch.bool)
     """
 
     def __init__(
@@ -55,7 +83,7 @@ class PredictedSafety:
         margin: float = 0.0,
         *,
         action_key: NestedKey = "action",
-        distance_key: NestedKey = "constraint_distance",
+        distance_key: NestedKey = ("next", "constraint_distance"),
     ):
         self.env = env
         self.policy = policy
@@ -95,47 +123,94 @@ class PredictedSafety:
         return distance > self.margin
 
 
+def _plan_entry(td: TensorDictBase, key: NestedKey, owner: str, what: str) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{owner}: the planner's output lacks {key!r} ({what}); planners write their plan "
+            "under ('plan', ...) (RandomShootingPlanner, ChoicePlanner). The output holds "
+            f"{list(td.keys(True, True))}."
+        )
+    return value
+
+
+def _as_key(plan_key: NestedKey, entry: str) -> tuple:
+    return (plan_key, entry) if isinstance(plan_key, str) else (*plan_key, entry)
+
+
 class OpenLoopPlanner(TensorDictModuleBase):
     """Executes a predicted-safe plan open loop while reality follows the prediction.
 
-    Wraps a :class:`RandomShootingPlanner`. When a new plan's smallest predicted constraint
-    distance exceeds ``margin`` for all its ``k`` steps, its remaining actions are queued and
-    returned at the next calls without planning (section 4.4.2: "if the agent can sample a
-    trajectory that ensures safety according to the dynamics model, then it can directly
-    execute all actions in the sampled sequence"). The queue is dropped, and the planner called
-    again, at the start of an episode (``step_count == 0``) and as soon as the observed state
-    leaves the predicted one by more than ``tolerance`` (in units of the model's typical
-    one-step change, when the model has a ``delta_std`` buffer, else in observation units):
-    this happens when the model is wrong, or when another action than the queued one was
-    executed (a DAgger learner's).
+    Wraps a planner that writes its plan to the tensordict (a
+    :class:`~torchrl_safe.planners.RandomShootingPlanner`). When a new plan's smallest
+    predicted constraint distance (``("plan", "min_distance")``) exceeds ``margin`` for all
+    its ``k`` steps, its remaining actions (``("plan", "actions")``) are queued with the states
+    they are predicted to reach (``("plan", "observations")``) and returned at the next calls
+    without planning (section 4.4.2: "if the agent can sample a trajectory that ensures safety
+    according to the dynamics model, then it can directly execute all actions in the sampled
+    sequence"). The queue is dropped, and the planner called again, at the start of an episode
+    (``step_count == 0``) and as soon as the observed state leaves the predicted one by more
+    than ``tolerance`` (in units of the model's typical one-step change, when the model has a
+    ``delta_std`` buffer, else in observation units): this happens when the model is wrong, or
+    when another action than the queued one was executed (a DAgger learner's).
 
-    The plan is replanned from scratch when ``open_loop=False``, which makes this a plain
-    closed-loop MPC. ``planned_calls`` / ``open_loop_calls`` count how the actions came.
+    Every call writes the action and the plan being executed (the planner's entries under
+    ``plan_key``, from the call that planned it), so the output has the same entries whether
+    the action was planned or queued. The plan is replanned from scratch when
+    ``open_loop=False``, which makes this a plain closed-loop MPC. ``planned_calls`` /
+    ``open_loop_calls`` count how the actions came.
 
     Args:
-        planner (RandomShootingPlanner): the planner.
+        planner (MPCPlannerBase): the planner, writing its plan under ``plan_key``.
         margin (float): distance a plan must keep over its horizon to run open loop.
         tolerance (float): allowed deviation between observed and predicted states.
         open_loop (bool): enable open-loop execution. Default ``True``.
 
+    Keyword Args:
+        observation_key, step_count_key (NestedKey): the real env's keys.
+        plan_key (NestedKey): where the planner writes its plan. Default: the planner's
+            ``plan_key``, else ``"plan"``.
+
     Only an unbatched state (a single real env) is supported in open-loop mode: a batch of
     real envs would need one queue per env.
+
+    Reference: section 4.4.2 of the thesis.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> from torchrl_safe.planners import RandomShootingPlanner
+        >>> from torchrl_safe.transforms import ConstraintDistance
+        >>> real = make_env("reacher", seed=0)
+        >>> model_env = TransformedEnv(
+        ...     LearnedModelEnv(DynamicsModel(8, 2, hidden_sizes=(32,)), real, task="reacher"),
+        ...     ConstraintDistance(make_constraint("reacher")),
+        ... )
+        >>> planner = RandomShootingPlanner(model_env, planning_horizon=5, num_candidates=50)
+        >>> expert = OpenLoopPlanner(planner, margin=0.0)
+        >>> td = expert(real.reset())
+        >>> td["action"].shape, td["plan", "actions"].shape, expert.planned_calls
+        (torch.Size([2]), torch.Size([5, 2]), 1)
     """
 
     def __init__(
         self,
-        planner: RandomShootingPlanner,
+        planner: MPCPlannerBase,
         margin: float = 0.0,
         tolerance: float = 1.0,
         open_loop: bool = True,
         *,
         observation_key: NestedKey = "observation",
         step_count_key: NestedKey = "step_count",
+        plan_key: NestedKey | None = None,
     ):
         super().__init__()
-        if not isinstance(planner, RandomShootingPlanner):
+        if not isinstance(planner, MPCPlannerBase):
             raise TypeError(
-                f"planner must be a RandomShootingPlanner, got {type(planner).__name__}."
+                "planner must be an MPCPlannerBase that writes its plan (e.g. a "
+                f"RandomShootingPlanner), got {type(planner).__name__}."
             )
         if not margin >= 0 or not tolerance > 0:
             raise ValueError(
@@ -147,15 +222,18 @@ class OpenLoopPlanner(TensorDictModuleBase):
         self.open_loop = bool(open_loop)
         self.observation_key = observation_key
         self.step_count_key = step_count_key
+        self.plan_key = getattr(planner, "plan_key", "plan") if plan_key is None else plan_key
         self.in_keys = list(planner.in_keys)
-        self.out_keys = [planner.action_key]
+        self.out_keys = list(planner.out_keys)
         self._queue: list[tuple[torch.Tensor, torch.Tensor]] = []
         self._expected: torch.Tensor | None = None
+        self._plan: TensorDictBase | None = None
         self.planned_calls = 0
         self.open_loop_calls = 0
 
     def reset_queue(self) -> None:
-        self._queue, self._expected = [], None
+        """Drops the queued actions: the next call plans."""
+        self._queue, self._expected, self._plan = [], None, None
 
     def _scale(self) -> torch.Tensor | float:
         model = getattr(self.planner.env, "world_model", None)
@@ -179,107 +257,89 @@ class OpenLoopPlanner(TensorDictModuleBase):
                 "OpenLoopPlanner runs open loop on one real env (an unbatched tensordict); "
                 f"got batch size {tuple(tensordict.batch_size)}. Use open_loop=False."
             )
+        action_key = self.planner.action_key
         if self.open_loop and self._queue and self._follows_prediction(tensordict):
             action, self._expected = self._queue.pop(0)
             self.open_loop_calls += 1
-            return tensordict.set(self.planner.action_key, action)
+            tensordict.set(action_key, action)
+            return tensordict.set(self.plan_key, self._plan.clone())
         self.reset_queue()
         out = self.planner(tensordict)
         self.planned_calls += 1
-        plan = self.planner.last_plan
-        predicted = plan.get("plan_observations", None)
-        if self.open_loop and predicted is not None:
-            if bool(plan["plan_min_distance"] > self.margin):
-                actions = plan["plan_actions"]
+        if not self.open_loop:
+            return out
+        name = type(self).__name__
+        plan = out.get(self.plan_key, None)
+        predicted = None if plan is None else plan.get("observations", None)
+        if predicted is not None:
+            distance = _plan_entry(
+                out, _as_key(self.plan_key, "min_distance"), name, "its smallest distance"
+            )
+            if bool(distance > self.margin):
+                actions = _plan_entry(out, _as_key(self.plan_key, "actions"), name, "the plan")
                 self._queue = [(actions[i], predicted[i]) for i in range(1, actions.shape[0])]
             self._expected = predicted[0]
+            self._plan = plan.clone()
         return out
-
-
-class ShieldedPolicy(TensorDictModuleBase):
-    """A policy whose action runs only where it is predicted safe, else a fallback's.
-
-    .. math::
-
-        a = \\begin{cases} \\pi(s) & \\text{if safe}(s, \\pi(s)) \\\\
-            \\pi_{\\text{fallback}}(s) & \\text{otherwise} \\end{cases}
-
-    ``is_safe`` is typically a :class:`PredictedSafety`. The policy's other outputs (e.g. a
-    mixture's ``choice``) are kept; ``override_key`` (bool, batch shape) tells where the
-    fallback acted, and with ``fallback_choice`` set, ``choice_key`` is set to it there (for a
-    mixture whose fallback is its SAFE policy).
-
-    Args:
-        policy (TensorDictModuleBase): the policy to shield.
-        fallback (TensorDictModuleBase): what acts where ``policy``'s action is not safe.
-        is_safe (callable): ``td -> bool tensor``, ``td`` holding the proposed action.
-
-    Keyword Args:
-        action_key, override_key, choice_key (NestedKey): the keys.
-        fallback_choice (int): the choice index of ``fallback`` in a mixture.
-    """
-
-    def __init__(
-        self,
-        policy: TensorDictModuleBase,
-        fallback: TensorDictModuleBase,
-        is_safe,
-        *,
-        action_key: NestedKey = "action",
-        override_key: NestedKey = "shield_override",
-        choice_key: NestedKey = "choice",
-        fallback_choice: int | None = None,
-    ):
-        super().__init__()
-        if not callable(is_safe):
-            raise TypeError("is_safe must be a callable td -> bool tensor.")
-        self.policy = policy
-        self.fallback = fallback
-        self.is_safe = is_safe
-        self.action_key = action_key
-        self.override_key = override_key
-        self.choice_key = choice_key
-        self.fallback_choice = fallback_choice
-        self.in_keys = list(dict.fromkeys([*policy.in_keys, *fallback.in_keys]))
-        self.out_keys = list(dict.fromkeys([*policy.out_keys, action_key, override_key]))
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        proposed = self.policy(tensordict.copy())
-        safe = self.is_safe(proposed).reshape(tensordict.batch_size)
-        for key in self.policy.out_keys:
-            tensordict.set(key, proposed.get(key))
-        if not bool(safe.all()):
-            fallback = self.fallback(tensordict.copy()).get(self.action_key)
-            action = proposed.get(self.action_key)
-            mask = safe.reshape(*safe.shape, *(1,) * (action.dim() - safe.dim()))
-            tensordict.set(self.action_key, torch.where(mask, action, fallback))
-            if self.fallback_choice is not None and self.choice_key in tensordict.keys():
-                choice = tensordict.get(self.choice_key)
-                tensordict.set(
-                    self.choice_key,
-                    torch.where(safe, choice, torch.full_like(choice, self.fallback_choice)),
-                )
-        return tensordict.set(self.override_key, ~safe)
 
 
 class FallbackPlanner(TensorDictModuleBase):
     """A planner whose action is replaced by a fallback's where its plan is not predicted safe.
 
-    After ``primary`` plans, where its best plan's smallest predicted constraint distance
-    (``primary.last_plan["plan_min_distance"]``) is not above ``margin``, the action of
+    After ``primary`` plans, where its plan's smallest predicted constraint distance (read from
+    its output, ``("plan", "min_distance")``) is not above ``margin``, the action of
     ``fallback`` (e.g. the random-shooting safeguard of Step II, which can choose any action)
-    is used instead, and ``choice_key`` is set to ``fallback_choice`` there (SAFE, for the
-    choice planner of Step III). ``fallback_key`` (bool, batch shape) tells where.
+    is used instead. ``fallback_key`` (bool, batch shape) tells where; the primary's other
+    outputs (its ``choice``, its plan) are kept as they are. To label a mixture's choice SAFE
+    where the fallback acted, follow this module with a
+    :class:`~torchrl_safe.actors.ChoiceOverride` (in a ``TensorDictSequential``), as Step III
+    does.
+
+    .. math::
+
+        a = \\begin{cases} a_\\text{primary} & \\text{if } \\min_i d(\\hat s_{t+i}) >
+            \\text{margin} \\\\ a_\\text{fallback} & \\text{otherwise} \\end{cases}
 
     Args:
-        primary: a planner exposing ``last_plan`` (:class:`ChoicePlanner`,
-            :class:`RandomShootingPlanner`).
+        primary (TensorDictModuleBase): a planner writing its plan to the tensordict
+            (:class:`~torchrl_safe.planners.ChoicePlanner`,
+            :class:`~torchrl_safe.planners.RandomShootingPlanner`).
         fallback (TensorDictModuleBase): what acts where the primary's plan is not safe.
         margin (float): the predicted distance a plan must keep.
 
     Keyword Args:
-        action_key, choice_key, fallback_key (NestedKey): the keys.
-        fallback_choice (int): written to ``choice_key`` where the fallback acts.
+        action_key (NestedKey): the action. Default ``"action"``.
+        min_distance_key (NestedKey): the primary's predicted smallest distance. Default
+            ``("plan", "min_distance")``.
+        fallback_key (NestedKey): where the bool "the fallback acted" is written. Default
+            ``"expert_fallback"``.
+
+    ``fallback_calls`` counts the batch elements the fallback acted on.
+
+    Reference: Algorithm 3 of the thesis (what runs in the real env must be predicted safe).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
+        >>> from torchrl_safe.models import DynamicsModel
+        >>> from torchrl_safe.planners import ChoicePlanner, RandomShootingPlanner
+        >>> from torchrl_safe.transforms import ConstraintDistance
+        >>> real = make_env("reacher", seed=0)
+        >>> model_env = TransformedEnv(
+        ...     LearnedModelEnv(DynamicsModel(8, 2, hidden_sizes=(32,)), real, task="reacher"),
+        ...     ConstraintDistance(make_constraint("reacher")),
+        ... )
+        >>> free = TensorDictModule(torch.nn.Linear(8, 2), ["observation"], ["action"])
+        >>> safe = TensorDictModule(torch.nn.Linear(8, 2), ["observation"], ["action"])
+        >>> expert = FallbackPlanner(
+        ...     ChoicePlanner(model_env, [free, safe], planning_horizon=5, num_candidates=8),
+        ...     RandomShootingPlanner(model_env, planning_horizon=5, num_candidates=50),
+        ... )
+        >>> td = expert(real.reset())
+        >>> td["expert_fallback"].dtype, td["action"].shape
+        (torch.bool, torch.Size([2]))
     """
 
     def __init__(
@@ -289,9 +349,8 @@ class FallbackPlanner(TensorDictModuleBase):
         margin: float = 0.0,
         *,
         action_key: NestedKey = "action",
-        choice_key: NestedKey = "choice",
+        min_distance_key: NestedKey = ("plan", "min_distance"),
         fallback_key: NestedKey = "expert_fallback",
-        fallback_choice: int | None = 1,
     ):
         super().__init__()
         if not margin >= 0:
@@ -300,26 +359,23 @@ class FallbackPlanner(TensorDictModuleBase):
         self.fallback = fallback
         self.margin = float(margin)
         self.action_key = action_key
-        self.choice_key = choice_key
+        self.min_distance_key = min_distance_key
         self.fallback_key = fallback_key
-        self.fallback_choice = fallback_choice
         self.in_keys = list(primary.in_keys)
         self.out_keys = list(dict.fromkeys([*primary.out_keys, action_key, fallback_key]))
         self.fallback_calls = 0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         out = self.primary(tensordict)
-        unsafe = ~(self.primary.last_plan["plan_min_distance"] > self.margin)
+        distance = _plan_entry(
+            out, self.min_distance_key, type(self).__name__, "the plan's smallest distance"
+        )
+        unsafe = ~(distance > self.margin)
         if bool(unsafe.any()):
             self.fallback_calls += int(unsafe.sum())
             action = out.get(self.action_key)
+            # a shallow copy: the fallback's own outputs (its plan) stay out of ``out``
             backup = self.fallback(tensordict.copy()).get(self.action_key)
             mask = unsafe.reshape(*unsafe.shape, *(1,) * (action.dim() - unsafe.dim()))
             out.set(self.action_key, torch.where(mask, backup, action))
-            if self.fallback_choice is not None and self.choice_key in out.keys():
-                choice = out.get(self.choice_key)
-                out.set(
-                    self.choice_key,
-                    torch.where(unsafe, torch.full_like(choice, self.fallback_choice), choice),
-                )
         return out.set(self.fallback_key, unsafe)
