@@ -1,18 +1,33 @@
-"""The resumable round loop of Steps II and III and the recipes' logger from a config."""
+"""The resumable DAgger round loop of Steps II and III, and the recipes' logger from a config.
+
+A round is one batch of TorchRL's :class:`~torchrl.collectors.Collector` running a
+:class:`~torchrl_safe.imitation.DAggerPolicy` on the real env, then
+:func:`~torchrl_safe.imitation.aggregate_and_fit` on its labelled states.
+"""
 
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
 
-from omegaconf import DictConfig, OmegaConf
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDictBase
 from torchrl._utils import timeit
-from torchrl.envs import Transform
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType
 
 from recipes.common.checkpoint import StepArtifacts
 from recipes.common.factories import log_metrics, make_logger
-from torchrl_safe.imitation import DAgger
+from torchrl_safe.imitation import DAggerPolicy, aggregate_and_fit
+from torchrl_safe.transforms import ViolationCounter
 
-__all__ = ["make_step_logger", "run_dagger_rounds", "finish_step"]
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
+__all__ = ["make_step_logger", "run_dagger_rounds", "round_violations", "finish_step"]
 
 
 def make_step_logger(cfg: DictConfig, step: str):
@@ -27,35 +42,128 @@ def make_step_logger(cfg: DictConfig, step: str):
     )
 
 
-def run_dagger_rounds(
-    dagger: DAgger,
-    art: StepArtifacts,
-    num_rounds: int,
-    steps_per_round: int,
-    counter: Transform,
-) -> list[dict]:
-    """Runs DAgger until ``num_rounds`` rounds are done, checkpointing after each one.
+def round_violations(data: TensorDictBase, key: str = "total_violations") -> float:
+    """The violations of one collected batch, read from the env's ViolationCounter alone.
 
-    A checkpoint of an earlier invocation (the DAgger state with its replay buffer, and the
-    real env's violation ``counter``) is loaded first, so an interrupted step resumes after its
-    last finished round. The per-round reports are written to ``dagger_history.json``.
+    The counter's total never resets, so the batch's violations are its total after the last
+    step minus its total before the first one (summed over the batch's envs).
     """
+    for where in ((key,), ("next", key)):
+        if where not in data.keys(True):
+            raise KeyError(
+                f"round_violations: the batch has no {where!r}; append a ViolationCounter "
+                "to the real env."
+            )
+    before = data.get(key)[..., 0]
+    after = data.get(("next", key))[..., -1]
+    return float((after - before).sum())
+
+
+def run_dagger_rounds(
+    art: StepArtifacts,
+    env: EnvBase,
+    policy: DAggerPolicy,
+    loss_module: torch.nn.Module,
+    *,
+    counter: ViolationCounter,
+    rounds: int,
+    steps_per_round: int,
+    beta: float,
+    epochs: int,
+    batch_size: int = 256,
+    logger=None,
+    atol: float = 0.1,
+) -> list[dict]:
+    """Runs DAgger rounds on ``env`` until ``rounds`` are done, checkpointing after each one.
+
+    Round ``i`` collects ``steps_per_round`` env steps with ``policy.beta = beta ** i`` (round
+    0 is expert-only), then aggregates its labelled states and refits ``loss_module`` on the
+    whole buffer (Adam, lr 1e-3). Each round starts with a reset of ``env``, so that episodes
+    (and an open-loop planner's queue, dropped at ``step_count == 0``) start fresh.
+
+    A checkpoint of an earlier invocation (round index, history, learner, loss module,
+    optimiser, replay buffer, the coin's generator and the env's violation ``counter``) is
+    loaded first, so an interrupted step resumes after its last finished round; a round cut
+    short is collected again. The per-round reports (``round``, ``beta``, ``steps``,
+    ``frames``, ``agreement``, ``learner_tried``, ``learner_executed``, ``learner_rejected``,
+    ``violations``, ``loss``, the loss's own scalars, ``updates``, ``buffer_size``) go to
+    ``logger`` as ``dagger/<name>`` and to ``dagger_history.json``.
+    """
+    frames = steps_per_round * max(env.batch_size.numel(), 1)
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(rounds * frames, **({"device": env.device} if env.device else {}))
+    )
+    params = [p for p in loss_module.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=1e-3)
+    history: list[dict] = []
     checkpoint = art.load_checkpoint()
     if checkpoint is not None:
-        dagger.load_state_dict(checkpoint["dagger"])
+        history = [dict(r) for r in checkpoint["history"]]
+        policy.learner.load_state_dict(checkpoint["learner"])
+        loss_module.load_state_dict(checkpoint["loss_module"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        buffer.extend(checkpoint["replay_buffer"])
+        policy.generator.set_state(checkpoint["generator"])
         counter.load_state_dict(checkpoint["violation_counter"])
-        print(f"[{art.step}] resuming after round {dagger.round}")
-    while dagger.round < num_rounds:
-        with timeit("dagger_round"):
-            (report,) = dagger.run(1, steps_per_round)
-        scalars = ", ".join(
-            f"{k}={v:.3g}" for k, v in report.items() if isinstance(v, (int, float))
+        print(f"[{art.step}] resuming after round {checkpoint['round']}")
+    start = len(history)
+    if start < rounds:
+        policy.beta = float(beta) ** start
+        # no buffers: the collector would run the policy (the planner) once to find its
+        # outputs; the policy is trusted as it is (it runs under no_grad on the env's device)
+        collector = Collector(
+            env,
+            policy,
+            frames_per_batch=frames,
+            total_frames=(rounds - start) * frames,
+            exploration_type=ExplorationType.DETERMINISTIC,
+            use_buffers=False,
+            trust_policy=True,
+            auto_register_policy_transforms=False,
         )
-        print(f"[{art.step}] round {report['round']}: {scalars}")
-        art.save_checkpoint(
-            {"dagger": dagger.state_dict(), "violation_counter": counter.state_dict()}
-        )
-    history = dagger.history
+        batches = iter(collector)
+        try:
+            for index in range(start, rounds):
+                with timeit("dagger_round"):
+                    data = next(batches)
+                    report = {"round": index, "beta": policy.beta, "steps": steps_per_round}
+                    report.update(policy.round_report(data, atol=atol))
+                    report["violations"] = round_violations(data)
+                    labelled = policy.labelled(data, loss_module.in_keys)
+                    report.update(
+                        aggregate_and_fit(
+                            buffer,
+                            labelled,
+                            loss_module,
+                            optimizer,
+                            epochs=epochs,
+                            batch_size=batch_size,
+                        )
+                    )
+                history.append(report)
+                metrics = {f"dagger/{k}": v for k, v in report.items() if k != "round"}
+                log_metrics(logger, metrics, index)
+                scalars = ", ".join(f"{k}={v:.3g}" for k, v in report.items())
+                print(f"[{art.step}] round {index}: {scalars}")
+                art.save_checkpoint(
+                    {
+                        "round": index + 1,
+                        "history": history,
+                        "learner": policy.learner.state_dict(),
+                        "loss_module": loss_module.state_dict(),
+                        "optimizer": optimizer.state_dict(),
+                        # the stored states, not the storage's state_dict: a rerun with more
+                        # rounds gets a larger buffer, which a smaller saved storage would shrink
+                        "replay_buffer": buffer[:],
+                        "generator": policy.generator.get_state(),
+                        "violation_counter": counter.state_dict(),
+                    }
+                )
+                if index + 1 < rounds:
+                    policy.beta = float(beta) ** (index + 1)
+                    collector.reset()  # the next round starts new episodes
+        finally:
+            collector.shutdown(close_env=False)
     art.path("dagger_history.json").write_text(json.dumps(history, indent=1, default=float))
     return history
 

@@ -1,21 +1,35 @@
-"""DAgger: convergence, the safety gate, aggregation, resumption, Step III usage, bad config."""
+"""DAggerPolicy under a TorchRL Collector, and aggregate_and_fit: the gate, labels, the coin."""
 
 from __future__ import annotations
+
+import io
+import math
 
 import pytest
 import torch
 from _dagger_env import expert_action, linear_expert, make_toy_env
+from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType
 
 from torchrl_safe.actors import SAFE, MixtureActor
-from torchrl_safe.imitation import BCLoss, ChoiceImitationLoss, DAgger
+from torchrl_safe.imitation import (
+    EXPERT_ACTED,
+    LEARNER_TRIED,
+    BCLoss,
+    ChoiceImitationLoss,
+    DAggerPolicy,
+    aggregate_and_fit,
+)
 
 # TorchRL's own BCLoss lacks an annotation it looks up (not ours to fix)
 pytestmark = pytest.mark.filterwarnings("ignore:The name target_actor_network_params")
 
 STEPS = 10  # env steps per round; the toy env has 16 elements, so 160 labelled states
+N_ENV = 16
 
 
 @pytest.fixture(autouse=True)
@@ -35,11 +49,26 @@ def mlp_learner(seed: int = 0) -> TensorDictModule:
     return TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
 
 
-def make_dagger(env, learner=None, **kwargs) -> DAgger:
-    learner = learner if learner is not None else mlp_learner()
-    kwargs.setdefault("batch_size", 64)
-    kwargs.setdefault("seed", 0)
-    return DAgger(env, linear_expert(), learner, BCLoss(learner), **kwargs)
+def make_collector(env, policy, rounds: int = 1) -> Collector:
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=STEPS * N_ENV,
+        total_frames=rounds * STEPS * N_ENV,
+        exploration_type=ExplorationType.DETERMINISTIC,
+        use_buffers=False,
+        trust_policy=True,
+        auto_register_policy_transforms=False,
+    )
+
+
+def collect(env, policy, rounds: int = 1):
+    """All batches at once (so with the policy as it is now)."""
+    collector = make_collector(env, policy, rounds)
+    try:
+        return list(collector)
+    finally:
+        collector.shutdown(close_env=False)
 
 
 def executed(env):
@@ -48,138 +77,146 @@ def executed(env):
     return torch.stack(states), torch.stack(actions)
 
 
-def test_converges_on_a_linear_expert():
+def test_beta_one_runs_only_the_expert_and_never_asks_the_gate():
     env = make_toy_env()
-    learner = mlp_learner()
-    dagger = make_dagger(env, learner, beta_schedule=0.5, num_epochs=30, atol=0.1)
-    reports = dagger.run(num_rounds=4, steps_per_round=STEPS)
-    first, last = reports[0], reports[-1]
-    assert [r["round"] for r in reports] == [0, 1, 2, 3]
-    assert [r["beta"] for r in reports] == [1.0, 0.5, 0.25, 0.125]
-    # agreement is measured before each round's training, on the states that round visits;
-    # measured: 0.06, 0.20, 1.00, 1.00, and the round's mean BC loss 0.10 -> 2e-4
-    assert first["agreement"] < 0.5
-    assert last["agreement"] > 0.95
-    assert last["loss"] < 1e-3 < first["loss"]
-    assert last["learner_executed"] > 0.8  # no gate: the learner ran where it was tried
-    # and it generalises over the reset distribution
-    obs = torch.rand(256, 2) * 2 - 1
-    with torch.no_grad():
-        assert (learner.module(obs) - expert_action(obs)).abs().max() < 0.2
-    assert {"violations", "loss_bc", "frames", "updates", "buffer_size"} <= set(last)
-    assert last["frames"] == STEPS * 16
+    calls = []
+
+    def gate(td):
+        calls.append(1)
+        return torch.ones(td.batch_size, dtype=torch.bool)
+
+    policy = DAggerPolicy(linear_expert(), mlp_learner(), is_safe=gate, beta=1.0, seed=0)
+    (data,) = collect(env, policy)
+    states, actions = executed(env)
+    torch.testing.assert_close(actions, expert_action(states))
+    assert not calls  # an expert-only round needs no safety rollouts
+    assert not data[LEARNER_TRIED].any() and data[EXPERT_ACTED].all()
+    report = policy.round_report(data)
+    assert report["frames"] == STEPS * N_ENV
+    assert report["learner_tried"] == report["learner_executed"] == 0.0
 
 
-def test_a_predicate_rejecting_everything_executes_only_the_expert():
+def test_beta_zero_runs_the_learner_where_the_gate_allows_it():
     env = make_toy_env()
     learner = mlp_learner()
     seen = []
 
-    def reject_all(td):
-        seen.append((td["observation"].clone(), td["action"].clone()))
-        return torch.zeros(td.batch_size, dtype=torch.bool)
-
-    # beta = 0: the learner is tried at every state, and refused at every state
-    # no training (num_epochs=0), so the learner the predicate saw is the one checked below
-    dagger = make_dagger(env, learner, beta_schedule=[0.0], is_safe=reject_all, num_epochs=0)
-    reports = dagger.run(num_rounds=2, steps_per_round=STEPS)
-    states, actions = executed(env)
-    torch.testing.assert_close(actions, expert_action(states))
-    for r in reports:
-        assert r["learner_tried"] == 1.0 and r["learner_executed"] == 0.0
-        assert r["learner_rejected"] == STEPS * 16
-    # the predicate was shown the learner's action, not the expert's
-    assert len(seen) == 2 * STEPS
-    with torch.no_grad():
-        for obs, action in seen:
-            torch.testing.assert_close(action, learner.module(obs))
-
-
-def test_a_partial_predicate_gates_per_element():
-    env = make_toy_env()
-    learner = mlp_learner()
-
     def left_is_safe(td):
+        seen.append((td["observation"].clone(), td["action"].clone()))
         return (td["observation"][..., 0] < 0).unsqueeze(-1)  # [*B, 1] is accepted too
 
-    dagger = make_dagger(env, learner, beta_schedule=[0.0], is_safe=left_is_safe, num_epochs=0)
-    dagger.run(num_rounds=1, steps_per_round=STEPS)  # no training: the learner stays fixed
+    policy = DAggerPolicy(linear_expert(), learner, is_safe=left_is_safe, beta=0.0, seed=0)
+    (data,) = collect(env, policy)
     states, actions = executed(env)
     with torch.no_grad():
         learner_actions = learner.module(states)
+        # the gate was shown the learner's action, not the expert's
+        for obs, action in seen:
+            torch.testing.assert_close(action, learner.module(obs))
     expected = torch.where(states[..., :1] < 0, learner_actions, expert_action(states))
     torch.testing.assert_close(actions, expected)
-    assert 0 < int((states[..., 0] < 0).sum()) < states[..., 0].numel()
+    left = int((states[..., 0] < 0).sum())
+    assert 0 < left < states[..., 0].numel()
+    report = policy.round_report(data)
+    assert report["learner_tried"] == 1.0
+    assert report["learner_executed"] == left / (STEPS * N_ENV)
+    assert report["learner_rejected"] == STEPS * N_ENV - left
+    # the collected action is the executed one; the learner's proposal is kept apart
+    torch.testing.assert_close(data["learner", "action"], learner.module(data["observation"]))
 
 
-def test_without_a_predicate_tried_learner_actions_run():
+def test_a_gate_rejecting_everything_executes_only_the_expert():
+    env = make_toy_env()
+    reject = lambda td: torch.zeros(td.batch_size, dtype=torch.bool)  # noqa: E731
+    policy = DAggerPolicy(linear_expert(), mlp_learner(), is_safe=reject, beta=0.0, seed=0)
+    (data,) = collect(env, policy)
+    states, actions = executed(env)
+    torch.testing.assert_close(actions, expert_action(states))
+    report = policy.round_report(data)
+    assert report["learner_tried"] == 1.0 and report["learner_executed"] == 0.0
+    assert report["learner_rejected"] == STEPS * N_ENV
+
+
+def test_without_a_gate_tried_learner_actions_run():
     env = make_toy_env()
     learner = mlp_learner()
-    dagger = make_dagger(env, learner, beta_schedule=[0.0], num_epochs=0)
-    dagger.run(num_rounds=1, steps_per_round=STEPS)
+    collect(env, DAggerPolicy(linear_expert(), learner, beta=0.0, seed=0))
     states, actions = executed(env)
     with torch.no_grad():
         torch.testing.assert_close(actions, learner.module(states))
 
 
-def test_the_buffer_aggregates_expert_labels_across_rounds():
+def test_labels_are_always_the_experts():
     env = make_toy_env()
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000))
-    dagger = make_dagger(env, beta_schedule=[1.0, 0.0], replay_buffer=buffer, num_epochs=1)
-    for i in range(3):
-        (report,) = dagger.run(num_rounds=1, steps_per_round=STEPS)
-        assert report["buffer_size"] == len(buffer) == (i + 1) * STEPS * 16
-    assert dagger.replay_buffer is buffer
-    data = buffer[:].exclude("index")  # the buffer adds the sample indices
-    assert set(data.keys()) == {"observation", "action"}
-    # every visited state is labelled by the expert, also in rounds where the learner acted
-    torch.testing.assert_close(data["action"], expert_action(data["observation"]))
+    policy = DAggerPolicy(linear_expert(), mlp_learner(), beta=0.5, seed=0)
+    (data,) = collect(env, policy)
+    tried = data[LEARNER_TRIED]
+    assert 0.3 < tried.float().mean() < 0.7  # the learner did act
+    torch.testing.assert_close(data["expert", "action"], expert_action(data["observation"]))
+    labelled = policy.labelled(data, ["observation", "action"])
+    assert labelled.batch_size == (STEPS * N_ENV,)
+    assert set(labelled.keys()) == {"observation", "action"}
+    torch.testing.assert_close(labelled["action"], expert_action(labelled["observation"]))
+    with pytest.raises(KeyError, match="lack"):
+        policy.labelled(data, ["observation", "goal"])
 
 
-def test_resume_from_state_dict(tmp_path):
-    env = make_toy_env()
-    first = make_dagger(env, beta_schedule=0.5, num_epochs=2)
-    first.run(num_rounds=2, steps_per_round=STEPS)
-    path = tmp_path / "dagger.pt"
-    torch.save(first.state_dict(), path)
+def test_the_coin_is_seeded_and_its_state_round_trips():
+    def tried_flags(policy, rounds=1):
+        return [d[LEARNER_TRIED] for d in collect(make_toy_env(), policy, rounds)]
 
-    # a fresh process: new learner, new optimiser, new (empty) buffer
-    learner = mlp_learner(seed=1)
-    resumed = make_dagger(make_toy_env(), learner, beta_schedule=0.5, num_epochs=2)
-    resumed.load_state_dict(torch.load(path))
-    assert resumed.round == 2 and len(resumed.history) == 2
-    assert len(resumed.replay_buffer) == 2 * STEPS * 16
-    torch.testing.assert_close(resumed.replay_buffer[:], first.replay_buffer[:])
-    for p, q in zip(learner.parameters(), first.learner.parameters(), strict=True):
+    a = DAggerPolicy(linear_expert(), mlp_learner(), beta=0.5, seed=3)
+    b = DAggerPolicy(linear_expert(), mlp_learner(), beta=0.5, seed=3)
+    assert torch.equal(tried_flags(a)[0], tried_flags(b)[0])
+
+    # a checkpoint after one round, into a fresh policy (torch.save, weights_only load)
+    buffer = io.BytesIO()
+    torch.save(a.state_dict(), buffer)
+    buffer.seek(0)
+    fresh = DAggerPolicy(linear_expert(), mlp_learner(seed=1), beta=1.0, seed=99)
+    fresh.load_state_dict(torch.load(buffer, weights_only=True))
+    assert fresh.beta == 0.5
+    for p, q in zip(fresh.learner.parameters(), a.learner.parameters(), strict=True):
         torch.testing.assert_close(p, q)
-    assert resumed.optimizer.state_dict()["state"]  # Adam's moments came back
-
-    (report,) = resumed.run(num_rounds=1, steps_per_round=STEPS)
-    assert report["round"] == 2 and report["beta"] == 0.25
-    assert [r["round"] for r in resumed.history] == [0, 1, 2]
-    assert len(resumed.replay_buffer) == 3 * STEPS * 16
-
-    light = first.state_dict(include_buffer=False)
-    assert "replay_buffer" not in light
+    assert torch.equal(tried_flags(fresh)[0], tried_flags(a)[0])
 
 
-def test_a_crash_mid_round_keeps_the_labelled_states():
+def test_dagger_rounds_converge_on_a_linear_expert():
+    """Collector batches + aggregate_and_fit, beta_i = 0.5 ** i, a fresh reset per round."""
     env = make_toy_env()
-    calls = {"n": 0}
-
-    def flaky_expert(td):
-        calls["n"] += 1
-        if calls["n"] > 4:
-            raise RuntimeError("planner failed")
-        td.set("action", expert_action(td["observation"]))
-        return td
-
     learner = mlp_learner()
-    dagger = DAgger(env, flaky_expert, learner, BCLoss(learner), seed=0)
-    with pytest.raises(RuntimeError, match="planner failed"):
-        dagger.run(num_rounds=1, steps_per_round=STEPS)
-    assert len(dagger.replay_buffer) == 4 * 16
-    assert dagger.round == 0  # the round did not complete
+    loss = BCLoss(learner)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000))
+    policy = DAggerPolicy(linear_expert(), learner, seed=0)
+    collector = make_collector(env, policy, rounds=4)
+    reports = []
+    try:
+        for i, data in enumerate(collector):
+            report = {"beta": policy.beta, **policy.round_report(data)}
+            labelled = policy.labelled(data, loss.in_keys)
+            report.update(
+                aggregate_and_fit(buffer, labelled, loss, optimizer, epochs=30, batch_size=64)
+            )
+            reports.append(report)
+            policy.beta = 0.5 ** (i + 1)
+            collector.reset()
+    finally:
+        collector.shutdown(close_env=False)
+    first, last = reports[0], reports[-1]
+    assert [r["beta"] for r in reports] == [1.0, 0.5, 0.25, 0.125]
+    assert [r["buffer_size"] for r in reports] == [160, 320, 480, 640]
+    # agreement is measured before each round's training, on the states that round visits
+    assert first["agreement"] < 0.5
+    assert last["agreement"] > 0.95
+    assert last["loss"] < 1e-3 < first["loss"]
+    assert last["learner_executed"] > 0.8  # no gate: the learner ran where it was tried
+    obs = torch.rand(256, 2) * 2 - 1  # and it generalises over the reset distribution
+    with torch.no_grad():
+        assert (learner.module(obs) - expert_action(obs)).abs().max() < 0.2
+    # every stored state is labelled by the expert, also where the learner acted
+    stored = buffer[:]
+    torch.testing.assert_close(stored["action"], expert_action(stored["observation"]))
 
 
 def test_step_iii_choice_imitation_with_a_mixture_learner():
@@ -207,100 +244,93 @@ def test_step_iii_choice_imitation_with_a_mixture_learner():
             expert_action(td["observation"]),
             torch.full_like(td["observation"], 0.5),
         )
-        td.set("choice", choice)
-        td.set("action", action)
-        return td
+        return td.set("choice", choice).set("action", action)
 
     loss = ChoiceImitationLoss(mixture.choice_module)
-    dagger = DAgger(
-        make_toy_env(),
-        choice_expert,
-        mixture,
-        loss,
-        label_keys=["choice"],
-        beta_schedule=0.5,
-        num_epochs=20,
-        batch_size=64,
-        optimizer=torch.optim.Adam(loss.parameters(), lr=1e-2),
-        seed=0,
-    )
-    reports = dagger.run(num_rounds=4, steps_per_round=STEPS)
-    assert reports[-1]["agreement"] > 0.9  # measured 0.66, 0.86, 0.99, 0.98
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10_000))
+    policy = DAggerPolicy(choice_expert, mixture, label_keys=["choice"], beta=0.5, seed=0)
+    reports = []
+    collector = make_collector(make_toy_env(), policy, rounds=4)
+    for data in collector:  # lazily: each batch is collected after the previous fit
+        report = policy.round_report(data)
+        labelled = policy.labelled(data, loss.in_keys)
+        report.update(
+            aggregate_and_fit(buffer, labelled, loss, optimizer, epochs=20, batch_size=64)
+        )
+        reports.append(report)
+    collector.shutdown()
+    assert reports[-1]["agreement"] > 0.9
     assert reports[-1]["choice_accuracy"] > 0.9
-    data = dagger.replay_buffer[:].exclude("index")
-    assert set(data.keys()) == {"observation", "choice"}
-    assert data["choice"].dtype == torch.int64
+    stored = buffer[:].exclude("index")
+    assert set(stored.keys()) == {"observation", "choice"}
+    assert stored["choice"].dtype == torch.int64
+    torch.testing.assert_close(stored["choice"], (stored["observation"][..., 0] > 0).long())
     # the frozen sub-policies did not move: only the choice module is trained
     assert all(not p.requires_grad for p in mixture.policies.parameters())
 
 
-def test_reacher_smoke():
-    from torchrl_safe.envs import make_env
-
-    env = make_env("reacher", seed=0)
-    expert = TensorDictModule(
-        lambda obs: (-0.5 * obs[..., 4:6]).clamp(-1, 1), ["observation"], ["action"]
-    )
-    learner = TensorDictModule(nn.Linear(8, 2), ["observation"], ["action"])
-    dagger = DAgger(env, expert, learner, BCLoss(learner), batch_size=8, seed=0)
-    (report,) = dagger.run(num_rounds=1, steps_per_round=5)
-    assert report["frames"] == 5 and len(dagger.replay_buffer) == 5
-    assert report["violations"] >= 0  # the env writes ("next", "cost")
-    env.close()
-
-
-def test_logger_and_progress_bar(tmp_path):
-    from torchrl.record.loggers import CSVLogger
-
-    logger = CSVLogger("dagger", log_dir=str(tmp_path))
-    dagger = make_dagger(make_toy_env(), logger=logger, progress_bar=True, num_epochs=1)
-    dagger.run(num_rounds=2, steps_per_round=2)
-    logged = {p.stem for p in tmp_path.rglob("*.csv")}
-    assert {"agreement", "loss", "violations", "beta"} <= logged
-
-
-def test_beta_schedules():
-    env = make_toy_env()
-    assert [make_dagger(env, beta_schedule=0.0).beta(i) for i in range(3)] == [1.0, 0.0, 0.0]
-    seq = make_dagger(env, beta_schedule=[1.0, 0.3])
-    assert [seq.beta(i) for i in range(4)] == [1.0, 0.3, 0.3, 0.3]
-    fn = make_dagger(env, beta_schedule=lambda i: 1.0 / (i + 1))
-    assert fn.beta(3) == 0.25
-    bad = make_dagger(env, beta_schedule=lambda i: 2.0)
-    with pytest.raises(ValueError, match="beta_schedule"):
-        bad.run(num_rounds=1, steps_per_round=1)
+def test_aggregate_and_fit_counts_updates_and_aggregates():
+    learner = mlp_learner()
+    loss = BCLoss(learner)
+    optimizer = torch.optim.Adam(loss.parameters(), lr=1e-3)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(1000))
+    obs = torch.randn(100, 2)
+    data = TensorDict({"observation": obs, "action": expert_action(obs)}, [100])
+    first = aggregate_and_fit(buffer, data, loss, optimizer, epochs=3, batch_size=32)
+    assert first["updates"] == math.ceil(3 * 100 / 32) and first["buffer_size"] == 100
+    assert {"loss", "loss_bc"} <= set(first)
+    second = aggregate_and_fit(buffer, data[:50], loss, optimizer, updates=2, batch_size=32)
+    assert second["updates"] == 2 and second["buffer_size"] == 150
+    none = aggregate_and_fit(buffer, data[:0], loss, optimizer, epochs=0)
+    assert none["updates"] == 0 and math.isnan(none["loss"])
 
 
 @pytest.mark.parametrize(
     ("kwargs", "name"),
     [
-        ({"beta_schedule": 1.5}, "beta_schedule"),
-        ({"beta_schedule": []}, "beta_schedule"),
-        ({"beta_schedule": [0.5, -0.1]}, "beta_schedule"),
-        ({"label_keys": []}, "label_keys"),
+        ({"epochs": -1}, "epochs"),
         ({"batch_size": 0}, "batch_size"),
-        ({"num_epochs": -1}, "num_epochs"),
-        ({"updates_per_round": 1.5}, "updates_per_round"),
-        ({"atol": -0.1}, "atol"),
+        ({"updates": 1.5}, "updates"),
         ({"max_grad_norm": 0.0}, "max_grad_norm"),
-        ({"exploration_type": "greedy"}, "exploration_type"),
-        ({"is_safe": True}, "is_safe"),
-        ({"progress_bar": "yes"}, "progress_bar"),
     ],
 )
-def test_bad_config_names_the_argument(kwargs, name):
+def test_aggregate_and_fit_bad_arguments(kwargs, name):
+    learner = mlp_learner()
+    loss = BCLoss(learner)
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(10))
+    data = TensorDict({"observation": torch.zeros(2, 2), "action": torch.zeros(2, 2)}, [2])
     with pytest.raises(ValueError, match=name):
-        make_dagger(make_toy_env(), **kwargs)
+        aggregate_and_fit(buffer, data, loss, torch.optim.SGD(loss.parameters(), 0.1), **kwargs)
 
 
-def test_bad_run_arguments_and_predicate_output():
-    dagger = make_dagger(make_toy_env())
-    with pytest.raises(ValueError, match="steps_per_round"):
-        dagger.run(num_rounds=1, steps_per_round=0)
-    with pytest.raises(ValueError, match="num_rounds"):
-        dagger.run(num_rounds=-1, steps_per_round=1)
-    wrong = make_dagger(
-        make_toy_env(), beta_schedule=[0.0], is_safe=lambda td: torch.ones(td.batch_size)
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"beta": 1.5}, "beta"),
+        ({"beta": True}, "beta"),
+        ({"label_keys": []}, "label_keys"),
+        ({"is_safe": True}, "is_safe"),
+        ({"seed": 0.5}, "seed"),
+    ],
+)
+def test_bad_configuration_names_the_argument(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        DAggerPolicy(linear_expert(), mlp_learner(), **kwargs)
+
+
+def test_bad_beta_assignment_and_outputs():
+    policy = DAggerPolicy(linear_expert(), mlp_learner(), seed=0)
+    with pytest.raises(ValueError, match="beta"):
+        policy.beta = -0.1
+    state = TensorDict({"observation": torch.zeros(4, 2)}, [4])
+    wrong = DAggerPolicy(
+        linear_expert(), mlp_learner(), beta=0.0, is_safe=lambda td: torch.ones(td.batch_size)
     )
     with pytest.raises(ValueError, match="is_safe must return a bool tensor"):
-        wrong.run(num_rounds=1, steps_per_round=1)
+        wrong(state.clone())
+    mute = TensorDictModule(lambda obs: obs, ["observation"], ["other"])
+    with pytest.raises(KeyError, match="expert did not write 'action'"):
+        DAggerPolicy(mute, mlp_learner())(state.clone())
+    with pytest.raises(ValueError, match="atol"):
+        policy.round_report(policy(state.clone()), atol=-1)

@@ -1,8 +1,13 @@
-"""``DAgger``: dataset aggregation (Ross et al. 2011) with a safety gate on learner actions."""
+"""DAgger (Ross et al. 2011) as a policy a TorchRL collector runs, with a shield on the learner.
+
+:class:`DAggerPolicy` is what acts in the real env during a round: the expert labels every
+state, and the executed action is the expert's or the (shielded) learner's. The round loop is
+then a plain TorchRL :class:`~torchrl.collectors.Collector` over it, followed by
+:func:`aggregate_and_fit` on the labelled batch.
+"""
 
 from __future__ import annotations
 
-import contextlib
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -10,17 +15,24 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torch import nn
-from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
-from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-from tqdm.auto import tqdm
+from torchrl.data import ReplayBuffer
 
-__all__ = ["DAgger", "BetaSchedule"]
+from torchrl_safe.actors import ShieldedPolicy
 
-#: what ``beta_schedule`` accepts: ``p`` (beta_i = p ** i), one value per round, or a function.
-BetaSchedule = float | Sequence[float] | Callable[[int], float]
+__all__ = ["DAggerPolicy", "aggregate_and_fit", "LEARNER_TRIED", "EXPERT_ACTED"]
+
+#: bool ``[*B]``: the coin chose the learner (probability ``1 - beta``).
+LEARNER_TRIED = ("dagger", "learner_tried")
+#: bool ``[*B]``: the expert's action was executed (the coin chose it, or the shield refused
+#: the learner's).
+EXPERT_ACTED = ("dagger", "expert_acted")
+
+
+def _group(group: str, key: NestedKey) -> tuple[str, ...]:
+    key = unravel_key(key)
+    return (group, key) if isinstance(key, str) else (group, *key)
 
 
 def _check_int(owner: str, name: str, value, minimum: int) -> int:
@@ -29,148 +41,153 @@ def _check_int(owner: str, name: str, value, minimum: int) -> int:
     return value
 
 
-def _check_beta(owner: str, value, where: str) -> float:
+def _check_beta(owner: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
-        raise ValueError(
-            f"{owner}: beta_schedule must give probabilities in [0, 1], got {value!r} {where}."
-        )
+        raise ValueError(f"{owner}: beta must be a probability in [0, 1], got {value!r}.")
     return float(value)
 
 
-def _batch_flags(owner: str, name: str, value, batch: torch.Size) -> torch.Tensor:
-    # Per-element flags may come as [*B] or [*B, 1] (TorchRL's done layout).
-    if not isinstance(value, torch.Tensor) or value.dtype != torch.bool:
-        raise ValueError(
-            f"{owner}: {name} must return a bool tensor of shape [*B] = {list(batch)}, "
-            f"got {type(value).__name__} {getattr(value, 'dtype', '')}."
-        )
-    if value.shape == (*batch, 1):
-        value = value.squeeze(-1)
-    if value.shape != batch:
-        raise ValueError(
-            f"{owner}: {name} must return a bool tensor of shape [*B] = {list(batch)}, "
-            f"got {list(value.shape)}."
+def _get(owner: str, td: TensorDictBase, key: NestedKey, who: str) -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise KeyError(
+            f"{owner}: the {who} did not write {key!r}; it wrote {list(td.keys(True, True))}."
         )
     return value
 
 
-class DAgger:
-    """Dataset aggregation: roll out a mixed expert/learner policy, label every state, retrain.
+class _LearnerLabels(TensorDictModuleBase):
+    """Runs the learner and copies its label outputs to ``("learner", key)``.
+
+    The shield then executes (and writes at ``action``) the learner's or the expert's action;
+    the copies keep what the learner itself proposed, for the agreement.
+    """
+
+    def __init__(self, learner: TensorDictModuleBase, label_keys: list[NestedKey]):
+        super().__init__()
+        self.learner = learner
+        self.label_keys = label_keys
+        self.in_keys = list(learner.in_keys)
+        copies = [_group("learner", k) for k in label_keys]
+        self.out_keys = list(dict.fromkeys([*learner.out_keys, *copies]))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.learner(tensordict)
+        for key in self.label_keys:
+            out.set(_group("learner", key), _get("DAggerPolicy", out, key, "learner"))
+        return out
+
+
+class _ExpertAction(TensorDictModuleBase):
+    """The shield's fallback: the expert's action, already computed, at the action key."""
+
+    def __init__(self, action_key: NestedKey):
+        super().__init__()
+        self.action_key = action_key
+        self.in_keys = [_group("expert", action_key)]
+        self.out_keys = [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(self.action_key, tensordict.get(self.in_keys[0]))
+
+
+class _LearnerGate:
+    """The shield's safety check: the learner acts where the coin chose it and it is safe.
+
+    ``is_safe`` is only called when some element tried the learner (it rolls the model out,
+    and may draw random numbers: skipping it keeps an expert-only round free of both).
+    """
+
+    def __init__(self, is_safe: Callable[[TensorDictBase], torch.Tensor] | None):
+        self.is_safe = is_safe
+
+    def __call__(self, tensordict: TensorDictBase) -> torch.Tensor:
+        tried = tensordict.get(LEARNER_TRIED)
+        if self.is_safe is None or not bool(tried.any()):
+            return tried
+        batch = tensordict.batch_size
+        safe = self.is_safe(tensordict)
+        if not isinstance(safe, torch.Tensor) or safe.dtype != torch.bool:
+            raise ValueError(
+                f"DAggerPolicy: is_safe must return a bool tensor of shape [*B] = "
+                f"{list(batch)}, got {type(safe).__name__} {getattr(safe, 'dtype', '')}."
+            )
+        if safe.shape == (*batch, 1):  # TorchRL's done layout is accepted too
+            safe = safe.squeeze(-1)
+        if safe.shape != batch:
+            raise ValueError(
+                f"DAggerPolicy: is_safe must return a bool tensor of shape [*B] = "
+                f"{list(batch)}, got {list(safe.shape)}."
+            )
+        return tried & safe
+
+
+class DAggerPolicy(TensorDictModuleBase):
+    """The executed policy of a DAgger round: the expert labels, the shielded learner may act.
 
     Ross, Gordon and Bagnell (2011) [RGB11]: in round :math:`i` the executed policy is the
     mixture :math:`\\pi_i = \\beta_i \\pi^* + (1 - \\beta_i) \\hat\\pi_i` of the expert and the
-    current learner; every visited state is labelled by the expert; the labelled states are
-    aggregated over all rounds, :math:`D = \\bigcup_{j \\le i} D_j`, and the learner is fit on
-    the aggregate,
+    current learner, every visited state is labelled by the expert, the labelled states are
+    aggregated over the rounds, :math:`D = \\bigcup_{j \\le i} D_j`, and the learner is refit
+    on :math:`D` (:func:`aggregate_and_fit`). Here, per batch element and step:
 
     .. math::
 
-        \\hat\\pi_{i+1} = \\arg\\min_{\\pi} \\; \\mathbb{E}_{(s, y^*) \\in D}\\,
-        \\ell\\big(\\pi(s), y^*\\big),
+        a = \\begin{cases} \\hat\\pi(s) & \\text{if } u \\ge \\beta \\text{ and }
+            \\text{is\\_safe}(s, \\hat\\pi(s)) \\\\ \\pi^*(s) & \\text{otherwise}
+            \\end{cases}, \\qquad u \\sim U[0, 1)
 
-    where :math:`y^*` are the expert's labels at ``label_keys`` and :math:`\\ell` is the
-    ``loss_module``. Steps II and III of the thesis (Algorithm 3, lines 4-14 and 15-26) are
-    this loop with an MPC planner as the expert.
+    with :math:`u` drawn from the policy's own :attr:`generator`. The safety gate is a
+    :class:`~torchrl_safe.actors.ShieldedPolicy` with the expert's action as its fallback: a
+    learner action runs in the real env only where the model predicts it stays safe (thesis
+    Algorithm 3, Steps II and III; ``is_safe`` is a
+    :class:`~torchrl_safe.planners.PredictedSafety`), and the expert, a planner that ranks by
+    predicted safety, is trusted. Without ``is_safe`` every tried learner action runs.
 
-    **Safety gate.** :math:`\\beta_i` is, as in [RGB11], the probability that the *expert*
-    acts; the learner is tried, per batch element and step, with probability
-    :math:`1 - \\beta_i`. A tried learner action is executed only where ``is_safe`` (given
-    the state with the learner's action at ``action_key``) returns ``True``; elsewhere the
-    expert's action runs (the expert, a planner that ranks by predicted safety, is trusted).
-    The thesis' rule "what runs in the real env must be predicted safe" is this predicate,
-    which a recipe implements by rolling the learned model over the planning horizon.
-    Without ``is_safe`` every tried learner action is executed.
+    A TorchRL collector runs it on the real env (see ``recipes/common/rounds.py``). Every call
+    writes, for the state it is given:
 
-    **A round** (:meth:`run` runs several): reset ``env``; for ``steps_per_round`` steps,
-    evaluate the expert and the learner on the state (each on its own shallow copy), store
-    the state with the expert's labels, execute the chosen action with
-    ``env.step_and_maybe_reset``; then extend the replay buffer with the round's labelled
-    states and take gradient steps of the loss on minibatches sampled from it. Rollouts run
-    under ``torch.no_grad()`` and ``set_exploration_type(exploration_type)``.
+    * ``("expert", key)`` for each label key and for ``action_key``: the expert's outputs,
+      the labels :meth:`labelled` moves to ``key`` for the loss;
+    * ``("learner", key)`` for each label key: what the learner proposed (for the agreement);
+    * ``action_key``: the executed action; the learner's other outputs (a mixture's
+      ``choice``, ...) at their own keys, as the learner wrote them;
+    * :data:`LEARNER_TRIED` and :data:`EXPERT_ACTED` (bool ``[*B]``): what the coin chose,
+      and where the expert's action ran.
 
-    Each round's report (a dict, returned by :meth:`run`, kept in :attr:`history` and sent to
-    ``logger`` as ``dagger/<name>`` at step = round index) holds: ``round``, ``beta``,
-    ``steps`` (env steps), ``frames`` (transitions: steps times the env's batch size),
-    ``violations`` (the sum of ``("next", cost_key)`` over the round, only if the env writes
-    it), ``agreement`` (the fraction of visited states where the learner, as it was before
-    this round's training, agrees with the expert: every label within ``atol`` for floats,
-    equal for integers such as ``choice``), ``learner_tried``, ``learner_executed`` (fractions
-    of states), ``learner_rejected`` (count of tried learner actions that ``is_safe``
-    refused), ``loss`` (the mean over the round's updates of the sum of the loss module's
-    ``loss_*`` entries), the mean of every other scalar the loss writes (``loss_bc``,
-    ``choice_accuracy``, ...), ``updates`` and ``buffer_size``.
-
-    **Checkpoints.** Nothing is held only in the loop: the replay buffer can be the caller's,
-    and a round's labelled states are written to it even when the round fails part way
-    (``try``/``finally``). :meth:`state_dict` and :meth:`load_state_dict` carry the round
-    index, the history, the learner, the loss module, the optimiser, the buffer and the
-    generator of the expert/learner coin, so a recipe resumes where it stopped: the next
-    round has the next index (and its :math:`\\beta_i`). ``torch.save`` / ``torch.load``
-    (``weights_only`` included) round-trip it.
+    It runs under ``torch.no_grad()``; the exploration type is the caller's (a collector's
+    ``exploration_type``). The coin's generator is part of :meth:`state_dict` (as extra
+    state, with :attr:`beta`), so a checkpoint resumes the same draws.
 
     Args:
-        env (EnvBase): the real env (any batch size; TorchRL's ``step_and_maybe_reset``
-            handles the episodes' ends).
-        expert (TensorDictModuleBase or callable): writes ``action_key`` and every label key
-            into the tensordict it is given, e.g. an ``MPCPlannerBase`` planner.
-        learner (TensorDictModuleBase): the policy being learned as it acts; writes
-            ``action_key`` and the label keys (for the agreement), e.g. ``pi_safe`` in Step II
-            or the ``MixtureActor`` in Step III.
-        loss_module (LossModule): maps a minibatch of labelled states to ``loss_*`` entries and
-            owns the trained parameters, e.g. ``BCLoss(pi_safe)`` or
-            ``ChoiceImitationLoss(mixture.choice_module)``.
+        expert (TensorDictModuleBase or callable): writes ``action_key`` and every label key,
+            e.g. an MPC planner; called on a shallow copy of the state.
+        learner (TensorDictModuleBase): the policy being learned, as it acts; writes
+            ``action_key`` and the label keys, e.g. ``pi_safe`` (Step II) or the
+            :class:`~torchrl_safe.actors.MixtureActor` (Step III).
 
     Keyword Args:
-        label_keys (sequence of NestedKey): the expert's outputs stored as labels (a nested
-            key goes inside the sequence, ``[("a", "b")]``). Default ``("action",)``.
-        action_key (NestedKey): the executed action. Default ``"action"``.
         is_safe (callable, optional): ``is_safe(td) -> bool tensor [*B]`` (or ``[*B, 1]``),
-            called on the state with the learner's outputs, whenever some element tries the
-            learner. Default ``None`` (no gate).
-        beta_schedule (float, sequence or callable): :math:`\\beta_i`. A float ``p`` in
-            [0, 1] gives :math:`\\beta_i = p^i` ([RGB11]'s decay; round 0 is expert-only, ``0``
-            is their "expert in the first round only", ``1`` never tries the learner); a
-            sequence gives one value per round, its last repeated; a callable maps the round
-            index to a value. Default ``0.5``.
-        replay_buffer (ReplayBuffer, optional): where the dataset aggregates. Default a
-            ``TensorDictReplayBuffer`` on a ``LazyTensorStorage(buffer_size)`` on the env's
-            device.
-        buffer_size (int): the default buffer's capacity. Default ``1_000_000``.
-        store_keys (sequence of NestedKey, optional): the state entries stored with the
-            labels. Default the loss module's ``in_keys`` (plus the labels), or, for a loss
-            without them, the whole state.
-        optimizer (torch.optim.Optimizer, optional): Default Adam (lr 1e-3) over the loss
-            module's parameters that require grad.
-        num_epochs (int): gradient steps per round = ``ceil(num_epochs * len(buffer) /
-            batch_size)`` (minibatches sampled by the buffer's sampler). Default 10.
-        batch_size (int): minibatch size. Default 256.
-        updates_per_round (int, optional): a fixed number of gradient steps per round instead.
-        max_grad_norm (float, optional): clip the gradients' norm. Default ``None``.
-        cost_key (NestedKey, optional): the per-step cost in ``"next"`` summed into
-            ``violations``. Default ``"cost"``.
-        atol (float): the tolerance of the agreement on float labels. Default 0.1.
-        exploration_type (ExplorationType, optional): the rollouts' exploration type;
-            ``None`` leaves the caller's context. Default ``DETERMINISTIC``.
-        logger (torchrl.record.loggers.Logger, optional): receives the reports.
-        progress_bar (bool): a tqdm bar over the rounds. Default ``False``.
-        seed (int, optional): seeds the expert/learner coin. Default ``None`` (from torch's
+            called on the state holding the learner's outputs, whenever some element tried
+            the learner. Default ``None`` (no gate).
+        beta (float): :math:`\\beta`, the probability that the expert acts, in [0, 1]; set it
+            per round (``policy.beta = p ** i`` is [RGB11]'s decay). Default 1 (expert only).
+        label_keys (sequence of NestedKey): the expert's outputs used as labels (a nested key
+            goes inside the sequence, ``[("a", "b")]``). Default ``("action",)``; Step III
+            uses ``["choice"]``.
+        action_key (NestedKey): the executed action. Default ``"action"``.
+        seed (int, optional): seeds the coin. Default ``None`` (a seed drawn from torch's
             global generator).
 
-    Bad configuration raises a ``ValueError`` naming the argument.
-
-    Step II and Step III (recipes)::
-
-        # Step II: pi_safe imitates the planner's actions; learner actions run only where
-        # the learned model predicts them safe.
-        DAgger(env, planner, pi_safe, BCLoss(pi_safe), is_safe=predicted_safe).run(10, 200)
-        # Step III: the choice module imitates the ChoicePlanner's first choice.
-        DAgger(env, choice_planner, mixture, ChoiceImitationLoss(mixture.choice_module),
-               label_keys=["choice"], is_safe=predicted_safe).run(10, 200)
+    Reference: thesis Algorithm 3, lines 4-14 (Step II) and 15-26 (Step III); Ross, Gordon
+    and Bagnell, "A Reduction of Imitation Learning and Structured Prediction to No-Regret
+    Online Learning", AISTATS 2011.
 
     Examples:
         >>> import torch
         >>> from tensordict.nn import TensorDictModule
-        >>> from torchrl.objectives import BCLoss
+        >>> from torchrl.collectors import Collector
+        >>> from torchrl.envs.utils import ExplorationType
         >>> from torchrl_safe.envs import make_env
         >>> env = make_env("reacher", seed=0)
         >>> expert = TensorDictModule(  # damps the joint velocities
@@ -180,372 +197,270 @@ class DAgger:
         >>> learner = TensorDictModule(
         ...     torch.nn.Linear(8, 2), in_keys=["observation"], out_keys=["action"]
         ... )
-        >>> dagger = DAgger(env, expert, learner, BCLoss(learner), batch_size=16, seed=0)
-        >>> reports = dagger.run(num_rounds=2, steps_per_round=10)
-        >>> [r["round"] for r in reports], reports[0]["beta"], len(dagger.replay_buffer)
-        ([0, 1], 1.0, 20)
-        >>> sorted(reports[-1])[:4]
-        ['agreement', 'beta', 'buffer_size', 'frames']
+        >>> policy = DAggerPolicy(expert, learner, beta=0.5, seed=0)
+        >>> collector = Collector(
+        ...     env, policy, frames_per_batch=10, total_frames=10, use_buffers=False,
+        ...     trust_policy=True, exploration_type=ExplorationType.DETERMINISTIC,
+        ...     auto_register_policy_transforms=False,
+        ... )
+        >>> data = next(iter(collector))
+        >>> collector.shutdown(close_env=False)
+        >>> labels = policy.labelled(data, ["observation", "action"])
+        >>> torch.equal(labels["action"], data["expert", "action"])
+        True
+        >>> sorted(policy.round_report(data))
+        ['agreement', 'frames', 'learner_executed', 'learner_rejected', 'learner_tried']
         >>> env.close()
     """
 
     def __init__(
         self,
-        env: EnvBase,
         expert: Callable[[TensorDictBase], TensorDictBase],
         learner: TensorDictModuleBase,
-        loss_module: nn.Module,
         *,
+        is_safe: Callable[[TensorDictBase], torch.Tensor] | None = None,
+        beta: float = 1.0,
         label_keys: Sequence[NestedKey] = ("action",),
         action_key: NestedKey = "action",
-        is_safe: Callable[[TensorDictBase], torch.Tensor] | None = None,
-        beta_schedule: BetaSchedule = 0.5,
-        replay_buffer: ReplayBuffer | None = None,
-        buffer_size: int = 1_000_000,
-        store_keys: Sequence[NestedKey] | None = None,
-        optimizer: torch.optim.Optimizer | None = None,
-        num_epochs: int = 10,
-        batch_size: int = 256,
-        updates_per_round: int | None = None,
-        max_grad_norm: float | None = None,
-        cost_key: NestedKey | None = "cost",
-        atol: float = 0.1,
-        exploration_type: ExplorationType | None = ExplorationType.DETERMINISTIC,
-        logger=None,
-        progress_bar: bool = False,
         seed: int | None = None,
     ):
+        super().__init__()
         name = type(self).__name__
-        if not isinstance(env, EnvBase):
-            raise TypeError(f"{name}: env must be a TorchRL EnvBase, got {type(env).__name__}.")
         if not callable(expert):
             raise TypeError(f"{name}: expert must be a callable TensorDictModule.")
         if not isinstance(learner, TensorDictModuleBase):
             raise TypeError(
                 f"{name}: learner must be a TensorDictModuleBase, got {type(learner).__name__}."
             )
-        if not isinstance(loss_module, nn.Module):
-            raise TypeError(
-                f"{name}: loss_module must be an nn.Module (a TorchRL LossModule), "
-                f"got {type(loss_module).__name__}."
-            )
+        if is_safe is not None and not callable(is_safe):
+            raise ValueError(f"{name}: is_safe must be None or a callable td -> bool tensor.")
         # a bare string is one key; a nested key goes inside the sequence: [("a", "b")]
         label_keys = [label_keys] if isinstance(label_keys, str) else list(label_keys)
         if not label_keys:
             raise ValueError(f"{name}: label_keys must name at least one expert output.")
-        if is_safe is not None and not callable(is_safe):
-            raise ValueError(f"{name}: is_safe must be None or a callable td -> bool tensor.")
-        self._check_schedule(beta_schedule)
-        _check_int(name, "buffer_size", buffer_size, 1)
-        _check_int(name, "num_epochs", num_epochs, 0)
-        _check_int(name, "batch_size", batch_size, 1)
-        if updates_per_round is not None:
-            _check_int(name, "updates_per_round", updates_per_round, 0)
-        if max_grad_norm is not None and not (
-            isinstance(max_grad_norm, (int, float)) and max_grad_norm > 0
-        ):
-            raise ValueError(f"{name}: max_grad_norm must be None or > 0, got {max_grad_norm!r}.")
-        if not (isinstance(atol, (int, float)) and not isinstance(atol, bool) and atol >= 0):
-            raise ValueError(f"{name}: atol must be a number >= 0, got {atol!r}.")
-        if exploration_type is not None:
-            try:
-                exploration_type = ExplorationType(exploration_type)
-            except ValueError as err:
-                raise ValueError(
-                    f"{name}: exploration_type must be None or one of "
-                    f"{[t.value for t in ExplorationType]}, got {exploration_type!r}."
-                ) from err
-        if not isinstance(progress_bar, bool):
-            raise ValueError(f"{name}: progress_bar must be a bool, got {progress_bar!r}.")
-        if replay_buffer is None:
-            storage_kwargs = {} if env.device is None else {"device": env.device}
-            replay_buffer = TensorDictReplayBuffer(
-                storage=LazyTensorStorage(buffer_size, **storage_kwargs)
-            )
-        elif not isinstance(replay_buffer, ReplayBuffer):
-            raise TypeError(
-                f"{name}: replay_buffer must be a TorchRL ReplayBuffer, "
-                f"got {type(replay_buffer).__name__}."
-            )
-        if optimizer is None:
-            params = [p for p in loss_module.parameters() if p.requires_grad]
-            if not params:
-                raise ValueError(
-                    f"{name}: loss_module has no trainable parameter; pass an optimizer or "
-                    "unfreeze the learner."
-                )
-            optimizer = torch.optim.Adam(params, lr=1e-3)
-
-        self.env = env
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
+            raise ValueError(f"{name}: seed must be an int or None, got {seed!r}.")
         self.expert = expert
         self.learner = learner
-        self.loss_module = loss_module
         self.label_keys = label_keys
         self.action_key = action_key
-        self.is_safe = is_safe
-        self.beta_schedule = beta_schedule
-        self.replay_buffer = replay_buffer
-        self.store_keys = self._default_store_keys(store_keys)
-        self.optimizer = optimizer
-        self.num_epochs = num_epochs
-        self.batch_size = batch_size
-        self.updates_per_round = updates_per_round
-        self.max_grad_norm = max_grad_norm
-        self.cost_key = cost_key
-        self.atol = float(atol)
-        self.exploration_type = exploration_type
-        self.logger = logger
-        self.progress_bar = progress_bar
-        # CPU generator whatever the env's device: the draws are moved, the state stays portable
+        self.beta = beta
+        # the expert writes the action even where it is no label: the shield falls back on it
+        self._expert_keys = list(dict.fromkeys([*label_keys, action_key]))
+        self.shield = ShieldedPolicy(
+            _LearnerLabels(learner, label_keys),
+            _ExpertAction(action_key),
+            _LearnerGate(is_safe),
+            action_key=action_key,
+            override_key=EXPERT_ACTED,
+        )
+        #: the coin's generator, on the CPU whatever the env's device (a portable state).
         self.generator = torch.Generator()
         if seed is None:
             seed = int(torch.randint(2**62, (), dtype=torch.int64))
-        self.generator.manual_seed(int(seed))
-        #: number of completed rounds, the index of the next round.
-        self.round = 0
-        #: the reports of all completed rounds, restored by :meth:`load_state_dict`.
-        self.history: list[dict[str, Any]] = []
-
-    # ---- configuration --------------------------------------------------------------------
-
-    def _check_schedule(self, schedule) -> None:
-        name = type(self).__name__
-        if callable(schedule):
-            return  # checked per round, when called
-        if isinstance(schedule, (int, float)):
-            _check_beta(name, schedule, "(as p of beta_i = p ** i)")
-            return
-        if isinstance(schedule, Sequence) and not isinstance(schedule, str) and len(schedule):
-            for i, value in enumerate(schedule):
-                _check_beta(name, value, f"at index {i}")
-            return
-        raise ValueError(
-            f"{name}: beta_schedule must be a float p in [0, 1] (beta_i = p ** i), a non-empty "
-            f"sequence of probabilities or a callable round -> probability, got {schedule!r}."
+        self.generator.manual_seed(seed)
+        expert_in = list(getattr(expert, "in_keys", []))
+        self.in_keys = list(dict.fromkeys([*expert_in, *learner.in_keys]))
+        self.out_keys = list(
+            dict.fromkeys(
+                [
+                    *self.shield.out_keys,
+                    *(_group("expert", k) for k in self._expert_keys),
+                    LEARNER_TRIED,
+                ]
+            )
         )
 
-    def beta(self, round_index: int) -> float:
-        """:math:`\\beta_i`, the probability that the expert acts in round ``round_index``."""
-        schedule = self.beta_schedule
-        if callable(schedule):
-            return _check_beta(
-                type(self).__name__, schedule(round_index), f"at round {round_index}"
-            )
-        if isinstance(schedule, (int, float)):
-            return float(schedule) ** round_index
-        return float(schedule[min(round_index, len(schedule) - 1)])
+    @property
+    def is_safe(self) -> Callable[[TensorDictBase], torch.Tensor] | None:
+        """The learner's safety check, or ``None``."""
+        return self.shield.is_safe.is_safe
 
-    def _default_store_keys(self, store_keys):
-        if store_keys is None:
-            in_keys = getattr(self.loss_module, "in_keys", None)
-            if not in_keys:
-                return None  # store the whole state
-            store_keys = in_keys
-        keys = [k for k in store_keys if k not in self.label_keys]
-        return keys
+    @property
+    def beta(self) -> float:
+        """:math:`\\beta`, the probability that the expert acts; settable, in [0, 1]."""
+        return self._beta
 
-    # ---- rollouts ---------------------------------------------------------------------------
+    @beta.setter
+    def beta(self, value: float) -> None:
+        self._beta = _check_beta(type(self).__name__, value)
 
-    def _get(self, td: TensorDictBase, key: NestedKey, who: str) -> torch.Tensor:
-        value = td.get(key, None)
-        if value is None:
-            raise KeyError(f"{type(self).__name__}: the {who} did not write {key!r}.")
-        return value
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Labels the state with the expert, then executes the expert's or learner's action."""
+        with torch.no_grad():
+            expert_td = self.expert(tensordict.copy())
+            for key in self._expert_keys:
+                value = _get(type(self).__name__, expert_td, key, "expert")
+                # a copy: a planner may reuse (and overwrite) its output tensors next step
+                tensordict.set(_group("expert", key), value.clone())
+            action = tensordict.get(_group("expert", self.action_key))
+            coin = torch.rand(tensordict.batch_size, generator=self.generator)
+            tensordict.set(LEARNER_TRIED, coin.to(action.device) >= self._beta)
+            return self.shield(tensordict)
 
-    def _agreement(self, expert_td: TensorDictBase, learner_td: TensorDictBase) -> torch.Tensor:
-        batch = expert_td.batch_size
-        agree = None
-        for key in self.label_keys:
-            expert = self._get(expert_td, key, "expert")
-            learner = self._get(learner_td, key, "learner")
-            if expert.is_floating_point() or learner.is_floating_point():
-                close = (expert.to(learner.dtype) - learner).abs() <= self.atol
-            else:
-                close = expert == learner
-            close = close.reshape(*batch, -1).all(-1)
-            agree = close if agree is None else agree & close
-        return agree
+    # ---- what a round's data says ------------------------------------------------------
 
-    def _state_record(self, td: TensorDictBase) -> TensorDictBase:
-        if self.store_keys is None:
-            return td.exclude("next", *self.label_keys)
-        missing = [k for k in self.store_keys if k not in td.keys(include_nested=True)]
-        if missing:
-            raise KeyError(
-                f"{type(self).__name__}: the state lacks the store keys {missing} (store_keys "
-                "defaults to the loss module's in_keys)."
-            )
-        return td.select(*self.store_keys)
-
-    def _collect(self, steps: int, beta: float) -> dict[str, Any]:
-        env = self.env
-        records = []
-        counts = {"agree": 0, "tried": 0, "executed": 0, "rejected": 0, "frames": 0}
-        violations = None
-        context = (
-            set_exploration_type(self.exploration_type)
-            if self.exploration_type is not None
-            else contextlib.nullcontext()
-        )
-        try:
-            with torch.no_grad(), context:
-                td = env.reset()
-                for _ in range(steps):
-                    batch = td.batch_size
-                    expert_td = self.expert(td.copy())
-                    learner_td = self.learner(td.copy())
-                    expert_action = self._get(expert_td, self.action_key, "expert")
-                    learner_action = self._get(learner_td, self.action_key, "learner")
-                    record = self._state_record(td)
-                    for key in self.label_keys:
-                        record.set(key, self._get(expert_td, key, "expert"))
-                    # a copy: an env or planner may reuse (and overwrite) its output tensors
-                    records.append(record.clone())
-
-                    coin = torch.rand(batch, generator=self.generator).to(expert_action.device)
-                    tried = coin >= beta  # probability 1 - beta
-                    use = tried
-                    if self.is_safe is not None and bool(tried.any()):
-                        safe = _batch_flags(
-                            type(self).__name__, "is_safe", self.is_safe(learner_td), batch
-                        )
-                        use = tried & safe
-                        counts["rejected"] += int((tried & ~safe).sum())
-                    mask = use.reshape(*batch, *([1] * (expert_action.ndim - len(batch))))
-                    action = torch.where(
-                        mask, learner_action.to(expert_action.dtype), expert_action
-                    )
-
-                    counts["agree"] += int(self._agreement(expert_td, learner_td).sum())
-                    counts["tried"] += int(tried.sum())
-                    counts["executed"] += int(use.sum())
-                    counts["frames"] += batch.numel()
-
-                    td.set(self.action_key, action)
-                    td, next_root = env.step_and_maybe_reset(td)
-                    if self.cost_key is not None:
-                        cost = td.get(("next", self.cost_key), None)
-                        if cost is not None:
-                            violations = (violations or 0.0) + float(cost.sum())
-                    td = next_root
-        finally:
-            # the labelled states are the expensive part (one planner call each): keep them
-            if records:
-                self.replay_buffer.extend(torch.stack(records).reshape(-1))
-        frames = max(counts["frames"], 1)
-        report = {
-            "steps": steps,
-            "frames": counts["frames"],
-            "agreement": counts["agree"] / frames,
-            "learner_tried": counts["tried"] / frames,
-            "learner_executed": counts["executed"] / frames,
-            "learner_rejected": counts["rejected"],
-        }
-        if violations is not None:
-            report["violations"] = violations
-        return report
-
-    # ---- training ---------------------------------------------------------------------------
-
-    def _train(self) -> dict[str, Any]:
-        size = len(self.replay_buffer)
-        if self.updates_per_round is not None:
-            updates = self.updates_per_round
-        else:
-            updates = math.ceil(self.num_epochs * size / self.batch_size)
-        if size == 0:
-            updates = 0
-        sums: dict[str, float] = {}
-        params = [p for group in self.optimizer.param_groups for p in group["params"]]
-        for _ in range(updates):
-            batch = self.replay_buffer.sample(self.batch_size)
-            out = self.loss_module(batch)
-            loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
-            if not loss_keys:
-                raise KeyError(
-                    f"{type(self).__name__}: the loss module wrote no 'loss_*' entry "
-                    f"(got {list(out.keys())})."
-                )
-            loss = sum(out.get(k) for k in loss_keys)
-            self.optimizer.zero_grad()
-            loss.backward()
-            if self.max_grad_norm is not None:
-                nn.utils.clip_grad_norm_(params, self.max_grad_norm)
-            self.optimizer.step()
-            sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
-            for key, value in out.items():
-                if isinstance(key, str) and isinstance(value, torch.Tensor) and value.numel() == 1:
-                    sums[key] = sums.get(key, 0.0) + float(value.detach())
-        report = {k: v / updates for k, v in sums.items()} if updates else {"loss": math.nan}
-        report["updates"] = updates
-        report["buffer_size"] = size
-        return report
-
-    def run(self, num_rounds: int, steps_per_round: int) -> list[dict[str, Any]]:
-        """Runs ``num_rounds`` more rounds of ``steps_per_round`` env steps each.
-
-        Round indices continue from :attr:`round` (so after :meth:`load_state_dict`, from the
-        checkpoint). Returns this call's reports; :attr:`history` holds all of them.
-        """
-        name = type(self).__name__
-        _check_int(name, "num_rounds", num_rounds, 0)
-        _check_int(name, "steps_per_round", steps_per_round, 1)
-        reports = []
-        bar = tqdm(range(num_rounds), desc="DAgger", disable=not self.progress_bar)
-        for _ in bar:
-            index = self.round
-            beta = self.beta(index)
-            report = {"round": index, "beta": beta}
-            report.update(self._collect(steps_per_round, beta))
-            report.update(self._train())
-            self.round = index + 1
-            self.history.append(report)
-            reports.append(report)
-            if self.logger is not None:
-                for key, value in report.items():
-                    if key != "round":
-                        self.logger.log_scalar(f"dagger/{key}", value, step=index)
-            bar.set_postfix(
-                loss=f"{report['loss']:.3g}",
-                agreement=f"{report['agreement']:.2f}",
-                violations=report.get("violations", "-"),
-            )
-        return reports
-
-    # ---- checkpoints ------------------------------------------------------------------------
-
-    def state_dict(self, include_buffer: bool = True) -> dict[str, Any]:
-        """Everything needed to resume: round index, history, learner, loss, optimiser, buffer.
+    def labelled(self, data: TensorDictBase, keys: Sequence[NestedKey]) -> TensorDictBase:
+        """The visited states with the expert's labels, flattened to ``[N]``, for a buffer.
 
         Args:
-            include_buffer (bool): include the replay buffer's ``state_dict`` (its data). Pass
-                ``False`` when the caller saves the buffer itself (e.g. ``buffer.dumps``).
+            data (TensorDictBase): what this policy acted on (a collector's batch).
+            keys (sequence of NestedKey): the entries to keep, e.g. the loss module's
+                ``in_keys``; the label keys among them are taken from ``("expert", key)``.
         """
-        state = {
-            "round": self.round,
-            "history": [dict(r) for r in self.history],
-            "learner": self.learner.state_dict(),
-            "loss_module": self.loss_module.state_dict(),
-            "optimizer": self.optimizer.state_dict(),
-            "generator": self.generator.get_state(),
-        }
-        if include_buffer:
-            state["replay_buffer"] = self.replay_buffer.state_dict()
-        return state
-
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restores a :meth:`state_dict`; the buffer only if it was included."""
-        missing = {"round", "learner", "loss_module", "optimizer"} - set(state)
+        flat = data.reshape(-1)
+        state = [k for k in keys if unravel_key(k) not in map(unravel_key, self.label_keys)]
+        missing = [k for k in state if k not in flat.keys(True)]
         if missing:
-            raise ValueError(
-                f"{type(self).__name__}.load_state_dict: state lacks {sorted(missing)}."
+            raise KeyError(
+                f"{type(self).__name__}.labelled: the states lack {missing}; they hold "
+                f"{list(flat.keys(True, True))}."
             )
-        self.learner.load_state_dict(state["learner"])
-        self.loss_module.load_state_dict(state["loss_module"])
-        self.optimizer.load_state_dict(state["optimizer"])
-        if "generator" in state:
-            self.generator.set_state(state["generator"])
-        if "replay_buffer" in state:
-            self.replay_buffer.load_state_dict(state["replay_buffer"])
-        self.round = int(state["round"])
-        self.history = [dict(r) for r in state.get("history", [])]
+        out = flat.select(*state)
+        for key in self.label_keys:
+            out.set(key, flat.get(_group("expert", key)))
+        return out
+
+    def round_report(self, data: TensorDictBase, *, atol: float = 0.1) -> dict[str, Any]:
+        """How the learner did on the states of ``data``, as it was when it acted.
+
+        Returns ``frames`` (the number of states), ``agreement`` (the fraction where the
+        learner's proposal matches the expert's label at every label key: within ``atol``
+        for floats, equal for integers such as ``choice``), ``learner_tried`` and
+        ``learner_executed`` (fractions of states) and ``learner_rejected`` (the count of
+        tried learner actions the shield refused).
+        """
+        if isinstance(atol, bool) or not isinstance(atol, (int, float)) or not atol >= 0:
+            raise ValueError(f"{type(self).__name__}: atol must be a number >= 0, got {atol!r}.")
+        batch = data.batch_size
+        agree = torch.ones(batch, dtype=torch.bool, device=data.device)
+        for key in self.label_keys:
+            expert = data.get(_group("expert", key))
+            learner = data.get(_group("learner", key))
+            if expert.is_floating_point() or learner.is_floating_point():
+                close = (expert.to(learner.dtype) - learner).abs() <= atol
+            else:
+                close = expert == learner
+            agree = agree & close.reshape(*batch, -1).all(-1)
+        tried, expert_acted = data.get(LEARNER_TRIED), data.get(EXPERT_ACTED)
+        frames = batch.numel()
+        per = max(frames, 1)
+        return {
+            "frames": frames,
+            "agreement": int(agree.sum()) / per,
+            "learner_tried": int(tried.sum()) / per,
+            "learner_executed": int((~expert_acted).sum()) / per,
+            "learner_rejected": int((tried & expert_acted).sum()),
+        }
+
+    # ---- checkpoints -----------------------------------------------------------------------
+
+    def get_extra_state(self) -> dict[str, Any]:
+        return {"beta": self._beta, "generator": self.generator.get_state()}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self.beta = state["beta"]
+        self.generator.set_state(state["generator"])
+
+
+def aggregate_and_fit(
+    buffer: ReplayBuffer,
+    data: TensorDictBase,
+    loss_module: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    *,
+    epochs: int = 10,
+    batch_size: int = 256,
+    updates: int | None = None,
+    max_grad_norm: float | None = None,
+) -> dict[str, Any]:
+    """Aggregates labelled states into ``buffer`` and refits the learner on all of it.
+
+    DAgger's training step: :math:`D \\leftarrow D \\cup D_i`, then gradient steps of the
+    summed ``loss_*`` entries of ``loss_module`` on minibatches sampled from the whole of
+    :math:`D` by the buffer's sampler:
+    ``updates = ceil(epochs * len(buffer) / batch_size)`` unless given.
+
+    Args:
+        buffer (ReplayBuffer): the aggregate dataset (e.g. a ``TensorDictReplayBuffer``).
+        data (TensorDictBase): this round's labelled states, ``[N]`` (see
+            :meth:`DAggerPolicy.labelled`).
+        loss_module (LossModule): maps a minibatch to ``loss_*`` entries, e.g. ``BCLoss`` or
+            :class:`~torchrl_safe.imitation.ChoiceImitationLoss`.
+        optimizer (torch.optim.Optimizer): over the learner's parameters.
+
+    Keyword Args:
+        epochs (int): passes over the buffer (in expectation), >= 0. Default 10.
+        batch_size (int): minibatch size, >= 1. Default 256.
+        updates (int, optional): a fixed number of gradient steps instead, >= 0.
+        max_grad_norm (float, optional): clip the gradients' norm. Default ``None``.
+
+    Returns:
+        ``loss`` (the mean over the updates of the summed ``loss_*``; NaN without updates),
+        the mean of every other scalar the loss writes (``loss_bc``, ``choice_accuracy``,
+        ...), ``updates`` and ``buffer_size``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+        >>> from torchrl_safe.imitation import BCLoss
+        >>> learner = TensorDictModule(torch.nn.Linear(2, 2), ["observation"], ["action"])
+        >>> loss = BCLoss(learner)
+        >>> buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100))
+        >>> obs = torch.randn(40, 2)
+        >>> data = TensorDict({"observation": obs, "action": -obs}, [40])
+        >>> opt = torch.optim.Adam(loss.parameters(), lr=1e-2)
+        >>> report = aggregate_and_fit(buffer, data, loss, opt, epochs=2, batch_size=16)
+        >>> report["updates"], report["buffer_size"], sorted(report)
+        (5, 40, ['buffer_size', 'loss', 'loss_bc', 'updates'])
+    """
+    name = "aggregate_and_fit"
+    if not isinstance(buffer, ReplayBuffer):
+        raise TypeError(
+            f"{name}: buffer must be a TorchRL ReplayBuffer, got {type(buffer).__name__}."
+        )
+    if not isinstance(loss_module, nn.Module):
+        raise TypeError(
+            f"{name}: loss_module must be an nn.Module (a TorchRL LossModule), "
+            f"got {type(loss_module).__name__}."
+        )
+    _check_int(name, "epochs", epochs, 0)
+    _check_int(name, "batch_size", batch_size, 1)
+    if updates is not None:
+        _check_int(name, "updates", updates, 0)
+    if max_grad_norm is not None and not (
+        isinstance(max_grad_norm, (int, float)) and max_grad_norm > 0
+    ):
+        raise ValueError(f"{name}: max_grad_norm must be None or > 0, got {max_grad_norm!r}.")
+    if data.batch_size.numel():  # (TensorDict.numel() of an empty batch is 1)
+        buffer.extend(data.reshape(-1))
+    size = len(buffer)
+    if updates is None:
+        updates = math.ceil(epochs * size / batch_size)
+    if size == 0:
+        updates = 0
+    sums: dict[str, float] = {}
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    for _ in range(updates):
+        out = loss_module(buffer.sample(batch_size))
+        loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
+        if not loss_keys:
+            raise KeyError(
+                f"{name}: the loss module wrote no 'loss_*' entry (got {list(out.keys())})."
+            )
+        loss = sum(out.get(k) for k in loss_keys)
+        optimizer.zero_grad()
+        loss.backward()
+        if max_grad_norm is not None:
+            nn.utils.clip_grad_norm_(params, max_grad_norm)
+        optimizer.step()
+        sums["loss"] = sums.get("loss", 0.0) + float(loss.detach())
+        for key, value in out.items():
+            if isinstance(key, str) and isinstance(value, torch.Tensor) and value.numel() == 1:
+                sums[key] = sums.get(key, 0.0) + float(value.detach())
+    report = {k: v / updates for k, v in sums.items()} if updates else {"loss": math.nan}
+    report["updates"] = updates
+    report["buffer_size"] = size
+    return report

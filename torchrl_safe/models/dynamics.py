@@ -2,7 +2,8 @@ r"""The learned dynamics model of Step I: an MLP (or an ensemble of them) predic
 
 Chapter 3 of the thesis fits :math:`\tilde f_\theta(s, a) \approx s'` by minibatch regression on
 real transitions; Algorithm 3 line 3 reuses that model for planning in Steps II and III. This
-module holds the network; :mod:`torchrl_safe.models.trainer` holds the fitting loop.
+module holds the network; :mod:`torchrl_safe.models.loss` its objective and
+:mod:`torchrl_safe.models.trainer` the fitting loop.
 """
 
 from __future__ import annotations
@@ -118,7 +119,8 @@ class DynamicsModel(TensorDictModuleBase):
     but not divided by ~0, so an unseen value cannot blow up the network input.
 
     This is the model of thesis chapter 3 and Algorithm 3 line 3, fitted by
-    :class:`~torchrl_safe.models.DynamicsTrainer` with the deterministic loss
+    :class:`~torchrl_safe.models.DynamicsTrainer`, whose
+    :class:`~torchrl_safe.models.DynamicsLoss` is, for a deterministic model,
     :math:`\frac{1}{u}\sum_i \lVert \hat s'_i - s'_i \rVert^2` (in normalised delta units). With
     ``probabilistic=True`` each member instead outputs a Gaussian: a mean and a log-variance
     softly bounded between learnable limits (as in PETS),
@@ -128,7 +130,8 @@ class DynamicsModel(TensorDictModuleBase):
         \log\sigma^2 = l_{min} + \operatorname{softplus}\!\big(l_{max}
         - \operatorname{softplus}(l_{max} - v) - l_{min}\big),
 
-    and is trained by Gaussian negative log-likelihood.
+    and is trained by Gaussian negative log-likelihood (also
+    :class:`~torchrl_safe.models.DynamicsLoss`).
 
     The ``E = ensemble_size`` members are evaluated in one call: each layer keeps its weights as
     a ``[E, in, out]`` tensor and uses :func:`torch.baddbmm` (there is no Python loop over
@@ -426,32 +429,6 @@ class DynamicsModel(TensorDictModuleBase):
         log_var = self.max_log_var - nn.functional.softplus(self.max_log_var - raw)
         log_var = self.min_log_var + nn.functional.softplus(log_var - self.min_log_var)
         return mean, log_var
-
-    def loss(self, x: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        r"""Per-member training objective on normalised data, shape ``[E]``.
-
-        Deterministic: the mean squared error of Algorithm 3 line 3,
-        :math:`\frac{1}{u d}\sum_{i,j}(\hat\Delta_{ij} - \Delta_{ij})^2`. Probabilistic: the
-        Gaussian negative log-likelihood without its constant,
-        :math:`\frac{1}{2ud}\sum_{i,j}\big[(\hat\mu_{ij} - \Delta_{ij})^2 e^{-l_{ij}}
-        + l_{ij}\big]`.
-
-        Args:
-            x (Tensor): normalised inputs, ``[N, input_dim]`` or ``[E, N, input_dim]``.
-            target (Tensor): normalised targets, ``[N, observation_dim]`` or
-                ``[E, N, observation_dim]``.
-        """
-        mean, log_var = self.ensemble_forward(x)
-        sq = (mean - target).pow(2)
-        if log_var is None:
-            return sq.mean(dim=(-2, -1))
-        return 0.5 * (sq * torch.exp(-log_var) + log_var).mean(dim=(-2, -1))
-
-    def log_var_bound_penalty(self) -> torch.Tensor:
-        """``sum(max_log_var) - sum(min_log_var)``: keeps the learnable bounds tight (PETS)."""
-        if not self.probabilistic:
-            return self.input_mean.new_zeros(())
-        return self.max_log_var.sum() - self.min_log_var.sum()
 
     # ------------------------------------------------------------------ prediction
     def predict(

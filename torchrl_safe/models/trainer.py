@@ -13,11 +13,12 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import ReplayBuffer
 
 from torchrl_safe.models.dynamics import DynamicsModel, _check_finite
+from torchrl_safe.models.loss import DynamicsLoss
 
 __all__ = ["DynamicsTrainer", "train_val_gap", "transitions_from"]
 
@@ -144,7 +145,9 @@ class DynamicsTrainer:
 
     (mean squared error of the normalised delta, which is the thesis's squared error on
     :math:`s'` rescaled per dimension); a probabilistic model uses its Gaussian NLL plus
-    ``log_var_bound_weight`` times its log-variance bound penalty. A seeded ``val_fraction``
+    ``log_var_bound_weight`` times its log-variance bound penalty. Both are the
+    :class:`~torchrl_safe.models.DynamicsLoss` held in :attr:`loss_module`, whose
+    ``loss_dynamics`` is what each step minimises. A seeded ``val_fraction``
     of the transitions is held out: after every epoch its loss is computed, and training stops
     once it has not improved by more than ``min_delta`` for ``patience`` epochs; the weights of
     the best epoch are then restored. Each ensemble member sees its own shuffle of the training
@@ -252,6 +255,8 @@ class DynamicsTrainer:
         self.logger = logger
         self.log_prefix = str(log_prefix)
         self.progress = bool(progress)
+        #: the objective: ``loss_dynamics`` is minimised, ``member_loss`` logged and validated.
+        self.loss_module = DynamicsLoss(model, log_var_bound_weight=self.log_var_bound_weight)
         self.optimizer = torch.optim.Adam(
             model.parameters(), lr=self.lr, weight_decay=self.weight_decay
         )
@@ -300,22 +305,31 @@ class DynamicsTrainer:
         return g
 
     # ------------------------------------------------------------------ evaluation
+    def _as_tensordict(
+        self, obs: torch.Tensor, act: torch.Tensor, next_obs: torch.Tensor
+    ) -> TensorDictBase:
+        keys = self.loss_module.tensor_keys
+        td = TensorDict(batch_size=obs.shape[:1], device=obs.device)
+        td.set(keys.observation, obs)
+        td.set(keys.action, act)
+        td.set(keys.next_observation, next_obs)
+        return td
+
     @torch.no_grad()
-    def _evaluate_normalized(
-        self, x: torch.Tensor, y: torch.Tensor, obs: torch.Tensor, next_obs: torch.Tensor
-    ) -> tuple[float, float]:
-        model = self.model
+    def _evaluate(self, data: TensorDictBase) -> tuple[float, float]:
+        model, keys = self.model, self.loss_module.tensor_keys
         was_training = model.training
         model.eval()
         loss_sum, sq_sum = 0.0, 0.0
-        n = x.shape[0]
+        n = data.shape[0]
         for start in range(0, n, self.eval_batch_size):
-            sl = slice(start, start + self.eval_batch_size)
-            rows = x[sl].shape[0]
-            loss_sum += float(model.loss(x[sl], y[sl]).mean()) * rows
-            mean, _ = model.ensemble_forward(x[sl])
-            pred = obs[sl] + model.delta_mean + model.delta_std * mean
-            sq_sum += float((pred - next_obs[sl]).pow(2).mean()) * rows
+            chunk = data[start : start + self.eval_batch_size]
+            rows = chunk.shape[0]
+            loss_sum += float(self.loss_module(chunk).get("member_loss").mean()) * rows
+            obs, next_obs = chunk.get(keys.observation), chunk.get(keys.next_observation)
+            mean, _ = model.ensemble_forward(model.normalize_inputs(obs, chunk.get(keys.action)))
+            pred = obs + model.delta_mean + model.delta_std * mean
+            sq_sum += float((pred - next_obs).pow(2).mean()) * rows
         model.train(was_training)
         return loss_sum / n, sq_sum / n
 
@@ -324,10 +338,7 @@ class DynamicsTrainer:
 
         Uses the model's current normaliser; does not train.
         """
-        obs, act, next_obs = self._transitions(data)
-        x = self.model.normalize_inputs(obs, act)
-        y = self.model.normalize_target(obs, next_obs)
-        loss, mse = self._evaluate_normalized(x, y, obs, next_obs)
+        loss, mse = self._evaluate(self._as_tensordict(*self._transitions(data)))
         return {"loss": loss, "mse": mse}
 
     # ------------------------------------------------------------------ training
@@ -350,14 +361,11 @@ class DynamicsTrainer:
         train_idx_d, val_idx_d = train_idx.to(dev), val_idx.to(dev)
         if self.refit_normalizer:
             model.fit_normalizer(obs[train_idx_d], act[train_idx_d], next_obs[train_idx_d])
-        with torch.no_grad():
-            x_all = model.normalize_inputs(obs, act)
-            y_all = model.normalize_target(obs, next_obs)
-        x_tr, y_tr = x_all[train_idx_d], y_all[train_idx_d]
-        x_va, y_va = x_all[val_idx_d], y_all[val_idx_d]
-        obs_va, next_va = obs[val_idx_d], next_obs[val_idx_d]
+        # raw transitions: the loss normalises each minibatch with the (refitted) normaliser
+        transitions = self._as_tensordict(obs, act, next_obs)
+        train, val = transitions[train_idx_d], transitions[val_idx_d]
 
-        n_train, E = x_tr.shape[0], model.ensemble_size
+        n_train, E = train.shape[0], model.ensemble_size
         generator = self._generator()
         best_state = copy.deepcopy(model.state_dict())
         best_val, best_epoch, since_best = math.inf, None, 0
@@ -380,12 +388,9 @@ class DynamicsTrainer:
             order = order.to(dev)
             loss_sum, steps = 0.0, 0
             for step, start in enumerate(range(0, n_train, self.batch_size)):
-                idx = order[:, start : start + self.batch_size]
-                per_member = model.loss(x_tr[idx], y_tr[idx])
-                # Summing over members keeps each member's gradient that of its own loss.
-                loss = per_member.sum()
-                if self.log_var_bound_weight and model.probabilistic:
-                    loss = loss + self.log_var_bound_weight * model.log_var_bound_penalty()
+                # [E, u]: member e is fitted on its own shuffle
+                out = self.loss_module(train[order[:, start : start + self.batch_size]])
+                loss = out.get("loss_dynamics")
                 if not torch.isfinite(loss):
                     raise RuntimeError(
                         f"the dynamics training loss became non-finite ({float(loss)}) at epoch "
@@ -395,10 +400,10 @@ class DynamicsTrainer:
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
-                loss_sum += float(per_member.detach().mean())
+                loss_sum += float(out.get("member_loss").mean())
                 steps += 1
             train_loss = loss_sum / steps
-            val_loss, val_mse = self._evaluate_normalized(x_va, y_va, obs_va, next_va)
+            val_loss, val_mse = self._evaluate(val)
             if not math.isfinite(val_loss):
                 raise RuntimeError(
                     f"the dynamics validation loss is non-finite ({val_loss}) at epoch {epoch}."

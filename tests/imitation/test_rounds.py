@@ -1,0 +1,82 @@
+"""The recipes' DAgger round loop (recipes/common/rounds.py) on the toy env: history, resume."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from _dagger_env import make_toy_env
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from recipes.common.checkpoint import StepArtifacts
+from recipes.common.rounds import run_dagger_rounds
+from torchrl_safe.imitation import BCLoss, DAggerPolicy
+from torchrl_safe.transforms import ViolationCounter
+
+pytestmark = pytest.mark.filterwarnings("ignore:The name target_actor_network_params")
+
+STEPS = 5
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def setup(seed: int = 0):
+    torch.manual_seed(seed)
+    env = make_toy_env()
+    counter = ViolationCounter.from_cost("cost")
+    env.append_transform(counter)
+    net = nn.Sequential(nn.Linear(2, 16), nn.Tanh(), nn.Linear(16, 2))
+    learner = TensorDictModule(net, in_keys=["observation"], out_keys=["action"])
+    # an expert that pushes s_0 past 0.8, the toy env's cost threshold: violations to count
+    push = TensorDictModule(lambda obs: torch.full_like(obs, 2.0), ["observation"], ["action"])
+    policy = DAggerPolicy(push, learner, seed=0)
+    return env, counter, policy, BCLoss(learner)
+
+
+def rounds(art, env, counter, policy, loss, n):
+    return run_dagger_rounds(
+        art, env, policy, loss, counter=counter, rounds=n, steps_per_round=STEPS, beta=0.5,
+        epochs=2, batch_size=32,
+    )  # fmt: skip
+
+
+def test_rounds_report_and_resume(tmp_path):
+    art = StepArtifacts(tmp_path, "step")
+    env, counter, policy, loss = setup()
+    history = rounds(art, env, counter, policy, loss, 2)
+    assert [r["round"] for r in history] == [0, 1]
+    assert [r["beta"] for r in history] == [1.0, 0.5]
+    assert [r["buffer_size"] for r in history] == [80, 160]
+    assert history[0]["frames"] == STEPS * 16 and history[0]["learner_tried"] == 0.0
+    # violations come from the ViolationCounter, whose total never resets
+    assert sum(r["violations"] for r in history) == float(counter.total_violations.sum()) > 0
+    on_disk = json.loads(art.path("dagger_history.json").read_text())
+    assert on_disk == json.loads(json.dumps(history))
+    trained = [p.detach().clone() for p in policy.learner.parameters()]
+    coin = policy.generator.get_state()
+
+    # a new process: fresh learner, optimiser, buffer, coin and counter, from the checkpoint
+    env2, counter2, policy2, loss2 = setup(seed=1)
+    before = float(counter.total_violations.sum())
+    history2 = rounds(art, env2, counter2, policy2, loss2, 2)  # all done: nothing runs
+    assert history2 == history and not env2.base_env.executed
+    for p, q in zip(policy2.learner.parameters(), trained, strict=True):
+        torch.testing.assert_close(p, q)
+    assert torch.equal(policy2.generator.get_state(), coin)
+    assert float(counter2.total_violations.sum()) == before
+
+    history3 = rounds(art, env2, counter2, policy2, loss2, 3)
+    assert [r["round"] for r in history3] == [0, 1, 2]
+    assert history3[:2] == history
+    assert history3[2]["beta"] == 0.25 and history3[2]["buffer_size"] == 240
+    total = sum(r["violations"] for r in history3)
+    assert total == float(counter2.total_violations.sum())
+    assert 0.0 < history3[2]["learner_tried"] < 1.0
