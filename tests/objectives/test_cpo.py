@@ -1,4 +1,5 @@
-"""CPOLoss: the dual solve in closed form, the update on a small CMDP, keys, bad input, NaN."""
+"""CPOLoss and CPOUpdate: the dual solve in closed form, the update on a small CMDP, keys,
+bad input, NaN."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from torchrl.objectives.utils import ValueEstimators
 from torchrl_safe.objectives import (
     CPO_CASES,
     CPOLoss,
+    CPOUpdate,
     cpo_dual_solve,
     cpo_step_direction,
     episode_cost_estimate,
@@ -126,7 +128,9 @@ def test_dual_solve_rejects_non_finite_input_and_bad_max_kl():
         cpo_dual_solve(1.0, 0.0, 1.0, 0.0, 0.0)
 
 
-# -- the loss ---------------------------------------------------------------------------------
+# -- the loss and the update ------------------------------------------------------------------
+
+UPDATE_OPTIONS = ("max_kl", "damping", "cg_iters", "cg_residual_tol", "max_backtracks")
 
 
 def _loss(**kwargs) -> CPOLoss:
@@ -134,9 +138,41 @@ def _loss(**kwargs) -> CPOLoss:
     return CPOLoss(make_actor(), make_critic(), make_critic("cost_value"), **kwargs)
 
 
+def _cpo(**kwargs) -> tuple[CPOLoss, CPOUpdate]:
+    """A loss and its update; the update's options go to CPOUpdate, the others to CPOLoss."""
+    options = {k: kwargs.pop(k) for k in (*UPDATE_OPTIONS, "backtrack_coeff") if k in kwargs}
+    loss = _loss(**kwargs)
+    return loss, CPOUpdate(loss, **options)
+
+
 def _batch(num_envs=8, horizon=10, actor=None):
     env = make_env(num_envs, horizon)
     return collect(env, actor if actor is not None else make_actor(), horizon)
+
+
+def _regress_critics(loss, optimizer, data, epochs, minibatch_size=None) -> dict[str, float]:
+    """What a CPO recipe does after the policy step: epochs of minibatch Adam on the critics."""
+    flat = loss.valid_rows(data)
+    n = flat.shape[0]
+    size = n if minibatch_size is None else min(minibatch_size, n)
+    means = {}
+    for _ in range(epochs):
+        sums, batches = {"loss_critic": 0.0, "loss_cost_critic": 0.0}, 0
+        for index in torch.randperm(n).split(size):
+            out = loss(flat[index])
+            optimizer.zero_grad(set_to_none=True)
+            (out["loss_critic"] + out["loss_cost_critic"]).backward()
+            optimizer.step()
+            for key in sums:
+                sums[key] += out[key].item()
+            batches += 1
+        means = {k: v / batches for k, v in sums.items()}
+    return means
+
+
+def _critic_optimizer(loss, lr=1e-3):
+    params = [*loss.critic_network.parameters(), *loss.cost_critic_network.parameters()]
+    return torch.optim.Adam(params, lr=lr)
 
 
 def test_cpo_brings_the_episode_cost_under_its_limit_on_the_hazard_cmdp():
@@ -150,23 +186,18 @@ def test_cpo_brings_the_episode_cost_under_its_limit_on_the_hazard_cmdp():
     horizon, limit, max_kl = 30, 2.0, 0.02
     env = make_env(32, horizon)
     actor = make_actor()
-    loss = CPOLoss(
-        actor,
-        make_critic(),
-        make_critic("cost_value"),
-        cost_limit=limit,
-        max_kl=max_kl,
-        critic_epochs=20,
-        critic_minibatch_size=256,
-    )
+    loss = CPOLoss(actor, make_critic(), make_critic("cost_value"), cost_limit=limit)
     loss.make_value_estimator(gamma=0.99, lmbda=0.95)
+    update = CPOUpdate(loss, max_kl=max_kl)
+    optimizer = _critic_optimizer(loss)
     costs, returns, cases = [], [], []
     start = time.perf_counter()
     for _ in range(20):
         data = collect(env, actor, horizon)
         costs.append(mean_episode_cost(data))
         returns.append(data["next", "reward"].sum(-2).mean().item())
-        info = loss.step(data)
+        info = update(data)
+        _regress_critics(loss, optimizer, data, epochs=20, minibatch_size=256)
         cases.append(info["case"])
         assert info["kl"] <= max_kl
         assert all(torch.isfinite(value).all() for value in info.values() if torch.is_tensor(value))
@@ -179,11 +210,41 @@ def test_cpo_brings_the_episode_cost_under_its_limit_on_the_hazard_cmdp():
     assert elapsed < 60
 
 
-def test_step_reports_its_diagnostics_and_writes_the_advantages():
+def test_the_loss_holds_no_optimizer_and_its_losses_give_critic_gradients_only():
     torch.manual_seed(0)
-    loss = _loss(critic_epochs=2)
+    loss = _loss()
+    assert not any(isinstance(v, torch.optim.Optimizer) for v in vars(loss).values())
+    assert not hasattr(loss, "critic_optimizer")
     data = _batch()
-    info = loss.step(data)
+    out = loss(data)
+    assert {"loss_critic", "loss_cost_critic"} <= set(out.keys())
+    assert set(loss.out_keys) == set(out.keys())
+    for key, value in out.items():
+        assert value.shape == () and torch.isfinite(value), key
+        # diagnostics are detached, as in TorchRL's losses; the losses are not
+        assert value.requires_grad == key.startswith("loss_"), key
+    (out["loss_critic"] + out["loss_cost_critic"]).backward()
+    for net in (loss.critic_network, loss.cost_critic_network):
+        assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in net.parameters())
+    # the targets are labels: no gradient reaches the actor, and none flows through them
+    assert all(p.grad is None for p in loss.actor_network.parameters())
+    # forward leaves its input alone; given the targets, it does not recompute them
+    assert "value_target" not in data.keys()
+    loss.compute_advantages(data)
+    data["value_target"] = torch.zeros_like(data["value_target"])
+    prediction = loss.critic_network(data.select("observation"))["state_value"]
+    expected = (prediction**2).mean()
+    torch.testing.assert_close(loss(data)["loss_critic"], expected)
+    without = _loss(log_explained_variance=False)
+    assert set(without(_batch()).keys()) == {"loss_critic", "loss_cost_critic"}
+
+
+def test_update_reports_its_diagnostics_and_writes_the_advantages():
+    torch.manual_seed(0)
+    loss, update = _cpo()
+    data = _batch()
+    critics = [p.detach().clone() for p in loss.critic_network.parameters()]
+    info = update(data)
     expected = {
         "kl",
         "step_size",
@@ -198,10 +259,8 @@ def test_step_reports_its_diagnostics_and_writes_the_advantages():
         "predicted_cost_change",
         "case",
         "case_id",
-        "loss_critic",
-        "loss_cost_critic",
     }
-    assert expected <= set(info.keys())
+    assert expected == set(info.keys())
     assert info["case"] == CPO_CASES[info["case_id"].item()]
     assert 0.0 <= info["step_size"] <= 1.0
     cost, length = episode_cost_estimate(data)
@@ -210,36 +269,59 @@ def test_step_reports_its_diagnostics_and_writes_the_advantages():
     assert info["constraint"] == pytest.approx(cost.item() - 2.0)
     for key in ("advantage", "value_target", "cost_advantage", "cost_value_target"):
         assert data[key].shape == (8, 10, 1)
-    out = loss(data)
-    assert set(out.keys()) == {"loss_critic", "loss_cost_critic"}
-    out["loss_cost_critic"].backward()
-    assert all(p.grad is not None for p in loss.cost_critic_network.parameters())
+    # the update moves the actor only
+    for p, q in zip(loss.critic_network.parameters(), critics, strict=True):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    assert update.step == update.__call__
+    assert "max_kl=0.01" in repr(update)
 
 
-def test_episode_cost_given_to_step_overrides_the_batch_estimate():
+def test_update_respects_the_kl_bound_and_the_case_logic():
+    """On the CMDP, far over the limit and far under it."""
     torch.manual_seed(0)
-    loss = _loss(critic_epochs=0)
-    info = loss.step(_batch(), episode_cost=10.0, episode_length=10.0)
+    for limit, case in ((0.0, "infeasible"), (100.0, "inactive")):
+        loss, update = _cpo(cost_limit=limit, max_kl=0.005)
+        data = _batch(num_envs=16, horizon=20)
+        before = torch.nn.utils.parameters_to_vector(loss.actor_network.parameters()).clone()
+        info = update(data)
+        assert info["case"] == case
+        assert info["step_size"] > 0 and 0 < info["kl"] <= 0.005
+        moved = torch.nn.utils.parameters_to_vector(loss.actor_network.parameters())
+        assert not torch.equal(before, moved)
+        if case == "infeasible":
+            # a recovery step: the cost surrogate must go down, whatever the reward does
+            assert info["nu"] > 0 and info["lambda"] == 0
+            assert info["cost_surrogate"] <= 0 and info["predicted_cost_change"] < 0
+        else:
+            assert info["nu"] == 0 and info["reward_surrogate"] >= 0
+
+
+def test_episode_cost_given_to_the_update_overrides_the_batch_estimate():
+    torch.manual_seed(0)
+    _, update = _cpo()
+    info = update(_batch(), episode_cost=10.0, episode_length=10.0)
     assert info["constraint"] == pytest.approx(8.0)
     with pytest.raises(ValueError, match="episode_cost"):
-        loss.step(_batch(), episode_cost=float("nan"))
+        update(_batch(), episode_cost=float("nan"))
+    with pytest.raises(ValueError, match="episode_length"):
+        update(_batch(), episode_cost=1.0, episode_length=0.0)
 
 
 def test_failed_line_search_leaves_the_policy_unchanged(monkeypatch):
-    import torchrl_safe.objectives.cpo as cpo_module
+    import torchrl_safe.objectives.cpo_update as cpo_update_module
 
-    real_kl = cpo_module.policy_kl
+    real_kl = cpo_update_module.policy_kl
 
     def kl_too_large_in_the_line_search(old, new, actions=None):
         # the Fisher (built with grad) is the true one; every candidate (no grad) looks too far
         kl = real_kl(old, new, actions)
         return kl if torch.is_grad_enabled() else kl + 1.0
 
-    monkeypatch.setattr(cpo_module, "policy_kl", kl_too_large_in_the_line_search)
+    monkeypatch.setattr(cpo_update_module, "policy_kl", kl_too_large_in_the_line_search)
     torch.manual_seed(0)
-    loss = _loss(max_backtracks=3, critic_epochs=0)
+    loss, update = _cpo(max_backtracks=3)
     before = [p.detach().clone() for p in loss.actor_network.parameters()]
-    info = loss.step(_batch())
+    info = update(_batch())
     assert info["step_size"] == 0.0 and info["kl"] == 0.0
     for p, q in zip(loss.actor_network.parameters(), before, strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
@@ -277,7 +359,7 @@ def test_cost_key_is_configurable():
     for loss in (_loss(cost_key="hazard_cost"), by_set_keys):
         assert loss.tensor_keys.cost == "hazard_cost"
         assert ("next", "hazard_cost") in loss.in_keys
-        info = loss.step(data.clone())
+        info = CPOUpdate(loss)(data.clone())
         assert torch.isfinite(info["constraint"])
 
 
@@ -303,12 +385,15 @@ def test_truncated_episodes_bootstrap_from_the_cost_critic_and_terminated_ones_d
 
 def test_no_nan_with_truncated_episodes_and_zero_cost():
     torch.manual_seed(0)
-    loss = _loss(cost_limit=0.0, critic_epochs=3)
+    loss, update = _cpo(cost_limit=0.0)
+    optimizer = _critic_optimizer(loss)
     actor = loss.actor_network
     for _ in range(3):
         data = _batch(actor=actor)
         data["next", "cost"].zero_()  # cost identically zero, every episode truncated
-        info = loss.step(data)
+        info = update(data)
+        losses = _regress_critics(loss, optimizer, data, epochs=3)
+        assert all(math.isfinite(v) for v in losses.values())
         for key, value in info.items():
             if torch.is_tensor(value):
                 assert torch.isfinite(value).all(), key
@@ -322,7 +407,7 @@ def test_no_nan_with_truncated_episodes_and_zero_cost():
     data["cost_advantage"] = torch.zeros(8, 10, 1)
     data["cost_value_target"] = torch.zeros(8, 10, 1)
     before = [p.detach().clone() for p in actor.parameters()]
-    info = loss.step(data)
+    info = update(data)
     assert info["case"] == "inactive" and info["step_size"] == 0.0
     for p, q in zip(actor.parameters(), before, strict=True):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
@@ -340,13 +425,20 @@ def test_bad_cost_limit_raises_value_error_naming_it(limit):
         ({"max_kl": 0.0}, "max_kl"),
         ({"damping": -1.0}, "damping"),
         ({"cg_iters": 0}, "cg_iters"),
+        ({"max_backtracks": 0}, "max_backtracks"),
         ({"backtrack_coeff": 1.5}, "backtrack_coeff"),
+        ({"backtrack_coeff": "0.5"}, "backtrack_coeff"),
         ({"loss_critic_type": "huber"}, "loss_critic_type"),
     ],
 )
 def test_bad_hyperparameters_raise_value_errors_naming_them(kwargs, name):
     with pytest.raises(ValueError, match=name):
-        _loss(**kwargs)
+        _cpo(**kwargs)
+
+
+def test_the_update_needs_a_cpo_loss():
+    with pytest.raises(TypeError, match="CPOLoss"):
+        CPOUpdate(make_critic())
 
 
 def test_shared_parameters_are_rejected():
@@ -361,17 +453,17 @@ def test_shared_parameters_are_rejected():
 
 
 def test_missing_cost_raises_key_error_naming_the_key_and_the_loss():
-    loss = _loss()
+    loss, update = _cpo()
     data = _batch()
     del data["next", "cost"]
-    for call in (loss.step, loss, loss.compute_advantages):
+    for call in (update, loss, loss.compute_advantages):
         with pytest.raises(KeyError, match=r"CPOLoss.*'next', 'cost'"):
             call(data.clone())
     # with the advantages already there, the batch's episode cost still needs the cost
     ready = loss.compute_advantages(_batch())
     del ready["next", "cost"]
     with pytest.raises(KeyError, match=r"CPOLoss.*'next', 'cost'"):
-        loss.step(ready)
+        update(ready)
     loss.set_keys(cost=("safety", "cost"))
     with pytest.raises(KeyError, match=r"'next', 'safety', 'cost'"):
         loss(data)
@@ -387,9 +479,9 @@ def test_missing_reward_raises_key_error():
 
 def test_default_gaes_are_built_on_first_use_and_can_be_rebuilt():
     torch.manual_seed(0)
-    loss = _loss(critic_epochs=1)
+    loss, update = _cpo()
     td = TensorDict(_batch(num_envs=2, horizon=3).to_dict(), [2, 3])
-    assert loss.step(td)["case"] in CPO_CASES
+    assert update(td)["case"] in CPO_CASES
     assert loss.value_estimator.gamma == pytest.approx(0.99)
     assert loss.cost_value_estimator.lmbda == pytest.approx(0.95)
     loss.make_value_estimator(gamma=0.9, lmbda=0.8, cost_gamma=1.0)

@@ -11,7 +11,14 @@ import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
 
-from recipes.common import OnPolicyTracker, steps_to_limit
+from recipes.common import (
+    CostSum,
+    OnPolicyCurve,
+    find_violation_counter,
+    make_onpolicy_env,
+    steps_to_limit,
+)
+from torchrl_safe.envs import make_env
 from torchrl_safe.objectives import CPO_CASES
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,6 +58,10 @@ def test_recipe_interrupted_then_resumed(tmp_path, script, overrides, step):
     assert (tmp_path / step / "checkpoint.pt").exists()
     first = json.loads((tmp_path / "curve.json").read_text())  # written at every checkpoint
     assert [p["steps"] for p in first] == [200]
+    # the checkpoint holds the ViolationCounter's per-env totals: the curve's count is theirs
+    checkpoint = torch.load(tmp_path / step / "checkpoint.pt", weights_only=False)
+    counted = checkpoint["violation_counter"]["total_violations"]
+    assert counted.shape == (2,) and float(counted.sum()) == first[0]["cumulative_violations"]
 
     out = run(script, *args)
     assert "resuming at 200 frames (1 batches)" in out
@@ -64,8 +75,6 @@ def test_recipe_interrupted_then_resumed(tmp_path, script, overrides, step):
     assert curve[1]["cumulative_violations"] >= curve[0]["cumulative_violations"]
     assert summary["real_steps"] == 400 and summary["batches"] == 2
     assert summary["cumulative_violations"] == curve[-1]["cumulative_violations"]
-    # the ViolationCounter's total was restored from the checkpoint: it saw every step too
-    assert summary["violation_counter_total"] == summary["cumulative_violations"]
     assert summary["final_return"] == curve[-1]["return"]
     assert summary["steps_to_limit"] == steps_to_limit(
         curve, summary["cost_limit"], summary["stay_batches"]
@@ -92,27 +101,58 @@ def test_steps_to_limit_needs_n_batches_in_a_row_at_or_under_the_limit():
         steps_to_limit(curve, 1.0, 0)
 
 
-def test_tracker_carries_episode_costs_across_batches():
-    tracker = OnPolicyTracker(cost_limit=1.0, stay_batches=1)
+def test_curve_reads_episode_costs_and_violations_from_the_env_transforms():
+    curve = OnPolicyCurve(cost_limit=1.0, stay_batches=1)
 
-    def batch(cost, done):
+    def batch(cost, episode_cost, total, done):
         done = torch.tensor([done]).unsqueeze(-1)
         reward = torch.full_like(done, -1.0, dtype=torch.float32)
-        nxt = {"cost": torch.tensor([cost]), "done": done, "episode_reward": reward}
+        nxt = {
+            "cost": torch.tensor([cost]),
+            "episode_cost": torch.tensor([episode_cost]),
+            "total_violations": torch.tensor([total]),
+            "done": done,
+            "episode_reward": reward,
+        }
         return TensorDict({"next": nxt}, [1, len(cost)])
 
-    first = tracker.record(batch([1.0, 1.0, 0.0], [False, True, False]))
+    first = curve.record(batch([1.0, 1.0, 0.0], [1.0, 2.0, 0.0], [1, 2, 2], [False, True, False]))
     assert first["episode_cost"] == 2.0 and first["episodes"] == 1
-    # the open episode's cost (0 so far) continues: 0 + 1 + 1 at its end
-    second = tracker.record(batch([1.0, 1.0, 0.0], [False, True, False]))
+    assert first["cumulative_violations"] == 2.0
+    # the running sum of the open episode is the env's (RewardSum's), carried across batches
+    second = curve.record(batch([1.0, 1.0, 0.0], [1.0, 2.0, 0.0], [3, 4, 4], [False, True, False]))
     assert second["episode_cost"] == 2.0 and second["cumulative_violations"] == 4.0
     # no episode ends: the renewal estimate (the batch's rows count as one episode each)
-    third = tracker.record(batch([1.0, 0.0, 0.0], [False, False, False]))
+    third = curve.record(batch([1.0, 0.0, 0.0], [1.0, 1.0, 1.0], [5, 5, 5], [False, False, False]))
     assert third["return"] is None and third["episode_cost"] == 1.0
-    state = tracker.state_dict()
-    other = OnPolicyTracker(1.0, 1)
-    other.load_state_dict(state)
-    assert other.curve == tracker.curve and other.cumulative_violations == 5.0
+    other = OnPolicyCurve(1.0, 1)
+    other.load_state_dict(curve.state_dict())
+    assert other.curve == curve.curve and other.cumulative_violations == 5.0
+
+
+def test_onpolicy_env_sums_episode_costs_and_counts_violations():
+    env = make_onpolicy_env("reacher", num_envs=2, seed=0)
+    try:
+        data = env.rollout(120, break_when_any_done=False)  # episodes of 50 steps, auto-reset
+        cost, done = data["next", "cost"], data["next", "done"].squeeze(-1)
+        running, ends = torch.zeros(2), []
+        for t in range(data.shape[1]):  # the sums the old tracker's Python loop made
+            running = running + cost[:, t]
+            torch.testing.assert_close(data["next", "episode_cost"][:, t], running)
+            ends.append(done[:, t].clone())
+            running = torch.where(done[:, t], torch.zeros_like(running), running)
+        assert torch.stack(ends, -1).sum() == 4
+        total = data["next", "total_violations"][:, -1]
+        assert torch.equal(total, (cost > 0).sum(-1))
+        counter = find_violation_counter(env)
+        assert torch.equal(counter.total_violations, total)
+    finally:
+        env.close()
+    without = make_env("reacher")
+    without.append_transform(CostSum())
+    with pytest.raises(LookupError, match="ViolationCounter"):
+        find_violation_counter(without)
+    without.close()
 
 
 def fake_curriculum(run_dir: Path, shift: float) -> None:

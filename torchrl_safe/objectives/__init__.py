@@ -1,7 +1,8 @@
 """Constrained-RL objectives (TorchRL 0.14 has none): CPO, PPO-Lagrangian, TRPO utilities.
 
-:class:`CPOLoss` takes a trust-region step that keeps a linearised episode cost under its
-limit; :class:`PPOLagrangianLoss` runs TorchRL's ``ClipPPOLoss`` on a Lagrangian advantage
+:class:`CPOLoss` holds CPO's networks and critic losses and :class:`CPOUpdate` takes its
+trust-region step, which keeps a linearised episode cost under the limit;
+:class:`PPOLagrangianLoss` runs TorchRL's ``ClipPPOLoss`` on a Lagrangian advantage
 whose multiplier (:class:`LagrangeMultiplier`, :class:`PIDLagrangeMultiplier`) tracks the
 violation. Both read the per-step cost at ``("next", "cost")``, shape ``[*B]`` or
 ``[*B, 1]``, and bound the expected undiscounted episode cost. :mod:`.trpo_utils` holds the
@@ -9,10 +10,11 @@ conjugate-gradient, Fisher-vector-product and line-search pieces for any TRPO-st
 """
 
 from torchrl_safe.objectives._common import episode_cost_estimate
-from torchrl_safe.objectives.cpo import (
+from torchrl_safe.objectives.cpo import CPOLoss
+from torchrl_safe.objectives.cpo_update import (
     CPO_CASES,
     CPODualSolution,
-    CPOLoss,
+    CPOUpdate,
     cpo_dual_solve,
     cpo_step_direction,
 )
@@ -26,6 +28,7 @@ __all__ = [
     "CPO_CASES",
     "CPODualSolution",
     "CPOLoss",
+    "CPOUpdate",
     "LagrangeMultiplier",
     "PIDLagrangeMultiplier",
     "PPOLagrangianLoss",

@@ -8,9 +8,10 @@ from numbers import Real
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
+from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value import GAE
 
-__all__ = ["episode_cost_estimate"]
+__all__ = ["CostCriticMixin", "episode_cost_estimate"]
 
 #: floor of the standard deviation when advantages are standardised: a batch whose cost is
 #: identically zero has a zero-variance cost advantage, and dividing by 0 would give NaN.
@@ -95,36 +96,33 @@ def read_next_cost(
     return cost.to(dtype)
 
 
-def make_cost_gae(
-    cost_critic,
-    *,
-    gamma: float,
-    lmbda: float,
-    cost_key: NestedKey,
-    cost_value_key: NestedKey,
-    cost_advantage_key: NestedKey,
-    cost_value_target_key: NestedKey,
-    done_key: NestedKey,
-    terminated_key: NestedKey,
-    **gae_kwargs,
-) -> GAE:
-    """TorchRL's GAE with the cost in the place of the reward.
+def pop_cost_hyperparams(hyperparams: dict) -> tuple[float, float]:
+    """Removes ``cost_gamma`` and ``cost_lmbda`` from ``hyperparams`` and returns them.
+
+    Each defaults to the reward's (``gamma``, ``lmbda``; else 0.99 and 0.95), which stay in
+    ``hyperparams`` for the reward estimator.
+    """
+    cost_gamma = hyperparams.pop("cost_gamma", None)
+    cost_lmbda = hyperparams.pop("cost_lmbda", None)
+    if cost_gamma is None:
+        cost_gamma = hyperparams.get("gamma", 0.99)
+    if cost_lmbda is None:
+        cost_lmbda = hyperparams.get("lmbda", 0.95)
+    return cost_gamma, cost_lmbda
+
+
+def make_cost_gae(cost_critic, keys, *, gamma: float, lmbda: float, **gae_kwargs) -> GAE:
+    """TorchRL's GAE with the cost in the place of the reward, on a loss's ``tensor_keys``.
 
     Bootstrapping follows TorchRL: a ``terminated`` step stops it, a step that is only
     ``done`` (truncated by a time limit) bootstraps from the cost critic at the next state.
+    ``gae_kwargs`` are other keyword arguments of :class:`~torchrl.objectives.value.GAE`.
     """
     gae_kwargs.pop("value_network", None)
     # the targets are regression labels: no gradient should flow through them
     gae_kwargs["differentiable"] = False
     gae = GAE(gamma=gamma, lmbda=lmbda, value_network=cost_critic, **gae_kwargs)
-    gae.set_keys(
-        reward=cost_key,
-        value=cost_value_key,
-        advantage=cost_advantage_key,
-        value_target=cost_value_target_key,
-        done=done_key,
-        terminated=terminated_key,
-    )
+    set_cost_gae_keys(gae, keys)
     return gae
 
 
@@ -162,6 +160,66 @@ def run_cost_gae(
     valid = work.get("shifted_valid", None)
     if valid is not None:
         tensordict.set("shifted_valid", valid)
+
+
+class CostCriticMixin:
+    """What a constrained loss with a cost critic and a cost GAE needs besides its parent.
+
+    The host is a TorchRL ``LossModule`` with ``cost_critic_network``, ``loss_critic_type``
+    and ``tensor_keys`` holding ``cost``, ``cost_value``, ``cost_advantage``,
+    ``cost_value_target``, ``reward``, ``done`` and ``terminated``. It sets
+    ``_cost_value_estimator`` to ``None`` before ``LossModule.__init__`` and builds it in its
+    ``make_value_estimator`` with :func:`make_cost_gae`.
+    """
+
+    @property
+    def cost_value_estimator(self) -> GAE:
+        """TorchRL's GAE run on the cost with the cost critic (built on first use)."""
+        # no class-level default: nn.Module keeps the GAE in _modules, which a class
+        # attribute of the same name would shadow
+        if getattr(self, "_cost_value_estimator", None) is None:
+            self.make_value_estimator()
+        return self._cost_value_estimator
+
+    def _cost_in_keys(self) -> set:
+        """The cost critic's inputs and the per-step cost under ``"next"``."""
+        cost = self.tensor_keys.cost
+        keys = set(self.cost_critic_network.in_keys)
+        keys.add(("next", *((cost,) if isinstance(cost, str) else cost)))
+        return keys
+
+    def _read_cost(self, tensordict: TensorDictBase) -> torch.Tensor:
+        keys = self.tensor_keys
+        return read_next_cost(tensordict, keys.cost, keys.reward, type(self).__name__)
+
+    def _compute_cost_advantage(self, tensordict: TensorDictBase, cost: torch.Tensor) -> None:
+        run_cost_gae(self.cost_value_estimator, tensordict, cost, self.tensor_keys.cost)
+
+    def _has_targets(self, tensordict: TensorDictBase, *, advantages: bool = True) -> bool:
+        """Whether the GAE outputs are there already (the targets, and the advantages)."""
+        keys = self.tensor_keys
+        needed = [keys.value_target, keys.cost_value_target]
+        if advantages:
+            needed += [keys.advantage, keys.cost_advantage]
+        present = tensordict.keys(True)
+        return all(k in present for k in needed)
+
+    def _cost_critic_loss(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The elementwise regression loss of the cost critic on its (detached) target."""
+        keys = self.tensor_keys
+        target = tensordict.get(keys.cost_value_target).detach()
+        critic = self.cost_critic_network
+        prediction = critic(tensordict.select(*critic.in_keys, strict=False)).get(keys.cost_value)
+        return distance_loss(target, prediction, loss_function=self.loss_critic_type)
+
+    def measure_episode_cost(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`episode_cost_estimate` of a batch, with this loss's cost and done keys.
+
+        A missing cost raises a ``KeyError`` naming the key and the loss.
+        """
+        keys = self.tensor_keys
+        self._read_cost(tensordict)
+        return episode_cost_estimate(tensordict, keys.cost, keys.done)
 
 
 def standardize(x: torch.Tensor) -> torch.Tensor:

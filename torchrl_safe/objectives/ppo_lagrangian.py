@@ -9,17 +9,15 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
-from torchrl.objectives.utils import ValueEstimators, distance_loss
-from torchrl.objectives.value import GAE
+from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_safe.objectives._common import (
+    CostCriticMixin,
     check_cost_limit,
     check_positive,
-    episode_cost_estimate,
     finite_scalar,
     make_cost_gae,
-    read_next_cost,
-    run_cost_gae,
+    pop_cost_hyperparams,
     set_cost_gae_keys,
     standardize,
 )
@@ -198,7 +196,7 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
         )
 
 
-class PPOLagrangianLoss(ClipPPOLoss):
+class PPOLagrangianLoss(CostCriticMixin, ClipPPOLoss):
     r"""PPO-clip on the Lagrangian advantage of a cost-constrained problem.
 
     For the constrained problem :math:`\max_\pi J_R(\pi)` s.t. :math:`J_C(\pi) \le d`, the
@@ -378,11 +376,7 @@ class PPOLagrangianLoss(ClipPPOLoss):
             torch.Tensor: the new multiplier.
         """
         if isinstance(episode_cost, TensorDictBase):
-            keys = self.tensor_keys
-            read_next_cost(episode_cost, keys.cost, keys.reward, type(self).__name__)  # names it
-            episode_cost, _ = episode_cost_estimate(
-                episode_cost, self.tensor_keys.cost, self.tensor_keys.done
-            )
+            episode_cost, _ = self.measure_episode_cost(episode_cost)
         episode_cost = finite_scalar(episode_cost, "episode_cost")
         return self.multiplier.update(episode_cost - self.cost_limit)
 
@@ -391,11 +385,9 @@ class PPOLagrangianLoss(ClipPPOLoss):
     def _set_in_keys(self):
         super()._set_in_keys()
         keys = set(self._in_keys)
-        cost_critic = getattr(self, "cost_critic_network", None)
-        if cost_critic is not None:
-            keys.update(cost_critic.in_keys)
-        cost = self.tensor_keys.cost
-        keys.add(("next", *((cost,) if isinstance(cost, str) else cost)))
+        # ClipPPOLoss.__init__ may ask before the cost critic is set
+        if getattr(self, "cost_critic_network", None) is not None:
+            keys.update(self._cost_in_keys())
         self._in_keys = list(keys)
 
     @property
@@ -423,33 +415,14 @@ class PPOLagrangianLoss(ClipPPOLoss):
                 0.99 and 0.95).
         """
         hp = dict(hyperparams)
-        cost_gamma = hp.pop("cost_gamma", None)
-        cost_lmbda = hp.pop("cost_lmbda", None)
+        cost_gamma, cost_lmbda = pop_cost_hyperparams(hp)
         super().make_value_estimator(value_type, **hp)
-        gamma = hp.get("gamma", 0.99)
-        lmbda = hp.get("lmbda", 0.95)
-        keys = self.tensor_keys
+        # the reward estimator may be another than GAE: only the device is shared
         extra = {"device": hp["device"]} if "device" in hp else {}
         self._cost_value_estimator = make_cost_gae(
-            self.cost_critic_network,
-            gamma=gamma if cost_gamma is None else cost_gamma,
-            lmbda=lmbda if cost_lmbda is None else cost_lmbda,
-            cost_key=keys.cost,
-            cost_value_key=keys.cost_value,
-            cost_advantage_key=keys.cost_advantage,
-            cost_value_target_key=keys.cost_value_target,
-            done_key=keys.done,
-            terminated_key=keys.terminated,
-            **extra,
+            self.cost_critic_network, self.tensor_keys, gamma=cost_gamma, lmbda=cost_lmbda, **extra
         )
         return self
-
-    @property
-    def cost_value_estimator(self) -> GAE:
-        """TorchRL's GAE run on the cost with the cost critic."""
-        if self._cost_value_estimator is None:
-            self.make_value_estimator()
-        return self._cost_value_estimator
 
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the reward and cost advantages and value targets into ``tensordict``.
@@ -460,15 +433,14 @@ class PPOLagrangianLoss(ClipPPOLoss):
         Returns:
             the same tensordict.
         """
-        keys = self.tensor_keys
-        cost = read_next_cost(tensordict, keys.cost, keys.reward, type(self).__name__)
+        cost = self._read_cost(tensordict)
         with torch.no_grad():
             self.value_estimator(
                 tensordict,
                 params=self._cached_critic_network_params_detached,
                 target_params=self.target_critic_network_params,
             )
-        run_cost_gae(self.cost_value_estimator, tensordict, cost, keys.cost)
+        self._compute_cost_advantage(tensordict, cost)
         return tensordict
 
     # -- the loss ---------------------------------------------------------------------------
@@ -486,9 +458,7 @@ class PPOLagrangianLoss(ClipPPOLoss):
         """
         keys = self.tensor_keys
         tensordict = tensordict.clone(False)
-        present = tensordict.keys(True)
-        needed = (keys.advantage, keys.value_target, keys.cost_advantage, keys.cost_value_target)
-        if not all(k in present for k in needed):
+        if not self._has_targets(tensordict):
             self.compute_advantages(tensordict)
         advantage = tensordict.get(keys.advantage)
         cost_advantage = tensordict.get(keys.cost_advantage)
@@ -502,13 +472,7 @@ class PPOLagrangianLoss(ClipPPOLoss):
         lam = self.multiplier().to(advantage.dtype)
         tensordict.set(keys.advantage, (advantage - lam * cost_advantage) / (1 + lam))
         out = super().forward(tensordict)
-
-        target = tensordict.get(keys.cost_value_target).detach()
-        cost_critic = self.cost_critic_network
-        prediction = cost_critic(tensordict.select(*cost_critic.in_keys, strict=False)).get(
-            keys.cost_value
-        )
-        loss = distance_loss(target, prediction, loss_function=self.loss_critic_type)
+        loss = self._cost_critic_loss(tensordict)
         out.set(
             "loss_cost_critic",
             self.cost_critic_coeff * self._reduce_loss(loss, tensordict).squeeze(-1),
