@@ -21,24 +21,34 @@ from recipes.common.factories import (
 )
 from recipes.common.model_env import load_step1, make_model_env
 from recipes.common.onpolicy import (
-    STEPS_TO_LIMIT_DEFINITION,
-    OnPolicyTracker,
+    OnPolicyUpdate,
     load_onpolicy_checkpoint,
-    make_onpolicy_agent,
-    make_onpolicy_env,
+    run_onpolicy,
     save_onpolicy_checkpoint,
+)
+from recipes.common.onpolicy_curve import (
+    STEPS_TO_LIMIT_DEFINITION,
+    OnPolicyCurve,
     scalar_info,
     steps_to_limit,
-    total_violations,
     write_json_atomic,
+)
+from recipes.common.onpolicy_env import (
+    CostSum,
+    find_violation_counter,
+    make_onpolicy_agent,
+    make_onpolicy_env,
 )
 from recipes.common.rounds import finish_step, make_step_logger, run_dagger_rounds
 
 __all__ = [
     "STEPS_TO_LIMIT_DEFINITION",
-    "OnPolicyTracker",
+    "CostSum",
+    "OnPolicyCurve",
+    "OnPolicyUpdate",
     "StepArtifacts",
     "evaluate_policy",
+    "find_violation_counter",
     "finish_step",
     "load_onpolicy_checkpoint",
     "load_step1",
@@ -56,9 +66,9 @@ __all__ = [
     "make_step_logger",
     "mlp_over",
     "run_dagger_rounds",
+    "run_onpolicy",
     "save_onpolicy_checkpoint",
     "scalar_info",
     "steps_to_limit",
-    "total_violations",
     "write_json_atomic",
 ]

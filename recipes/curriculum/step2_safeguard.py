@@ -35,7 +35,7 @@ from recipes.common import (
     run_dagger_rounds,
 )
 from torchrl_safe.envs import get_task, make_env
-from torchrl_safe.imitation import BCLoss, DAgger
+from torchrl_safe.imitation import BCLoss, DAggerPolicy
 from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
 from torchrl_safe.transforms import ViolationCounter
 
@@ -88,21 +88,23 @@ def run(cfg: DictConfig) -> dict:
     proposal = pi_free if cfg.planner.proposal == "free" else None
     expert = make_expert(cfg, model_env, proposal)
     logger = make_step_logger(cfg, STEP)
-    dagger = DAgger(
-        real_env,
+    dagger = DAggerPolicy(
         expert,
         pi_safe,
-        BCLoss(pi_safe),
         is_safe=PredictedSafety(model_env, pi_safe, cfg.planner.horizon, cfg.planner.safety_margin),
-        beta_schedule=cfg.safeguard.beta,
-        buffer_size=cfg.safeguard.rounds * cfg.safeguard.steps_per_round,
-        num_epochs=cfg.safeguard.epochs,
-        logger=logger,
-        progress_bar=True,
         seed=cfg.seed,
     )
     history = run_dagger_rounds(
-        dagger, art, cfg.safeguard.rounds, cfg.safeguard.steps_per_round, real_env.transform[-1]
+        art,
+        real_env,
+        dagger,
+        BCLoss(pi_safe),
+        counter=real_env.transform[-1],
+        rounds=cfg.safeguard.rounds,
+        steps_per_round=cfg.safeguard.steps_per_round,
+        beta=cfg.safeguard.beta,
+        epochs=cfg.safeguard.epochs,
+        logger=logger,
     )
     art.save("pi_safe.pt", pi_safe.state_dict())
 

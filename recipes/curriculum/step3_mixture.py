@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import hydra
 import torch
 from omegaconf import DictConfig
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl._utils import timeit
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -36,15 +36,14 @@ from recipes.common import (
     mlp_over,
     run_dagger_rounds,
 )
-from torchrl_safe.actors import MixtureActor
+from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
 from torchrl_safe.envs import get_task, make_env
-from torchrl_safe.imitation import ChoiceImitationLoss, DAgger
+from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
 from torchrl_safe.planners import (
     ChoicePlanner,
     FallbackPlanner,
     PredictedSafety,
     RandomShootingPlanner,
-    ShieldedPolicy,
 )
 from torchrl_safe.transforms import ViolationCounter
 
@@ -112,25 +111,28 @@ def run(cfg: DictConfig) -> dict:
         num_candidates=cfg.planner.num_candidates,
         safety_margin=cfg.planner.safety_margin,
     )
-    expert = FallbackPlanner(choice_planner, safeguard, margin=cfg.planner.safety_margin)
+    fallback = FallbackPlanner(choice_planner, safeguard, margin=cfg.planner.safety_margin)
+    expert = TensorDictSequential(fallback, ChoiceOverride(fallback.fallback_key, SAFE))
     logger = make_step_logger(cfg, STEP)
-    dagger = DAgger(
-        real_env,
+    dagger = DAggerPolicy(
         expert,
         mixture,
-        # SAFE labels are rare (most states are far from danger): weigh them up
-        ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
-        label_keys=["choice"],
         is_safe=PredictedSafety(model_env, mixture, cfg.mixture.horizon, cfg.planner.safety_margin),
-        beta_schedule=cfg.mixture.beta,
-        buffer_size=cfg.mixture.rounds * cfg.mixture.steps_per_round,
-        num_epochs=cfg.mixture.epochs,
-        logger=logger,
-        progress_bar=True,
+        label_keys=["choice"],
         seed=cfg.seed,
     )
     history = run_dagger_rounds(
-        dagger, art, cfg.mixture.rounds, cfg.mixture.steps_per_round, real_env.transform[-1]
+        art,
+        real_env,
+        dagger,
+        # SAFE labels are rare (most states are far from danger): weigh them up
+        ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
+        counter=real_env.transform[-1],
+        rounds=cfg.mixture.rounds,
+        steps_per_round=cfg.mixture.steps_per_round,
+        beta=cfg.mixture.beta,
+        epochs=cfg.mixture.epochs,
+        logger=logger,
     )
     art.save("choice.pt", choice.state_dict())
 
@@ -140,7 +142,7 @@ def run(cfg: DictConfig) -> dict:
         mixture,
         pi_safe,
         PredictedSafety(model_env, mixture, cfg.mixture.horizon, cfg.planner.safety_margin),
-        fallback_choice=1,
+        fallback_choice=SAFE,
     )
     with timeit("eval"), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 30_000)
@@ -180,7 +182,7 @@ def run(cfg: DictConfig) -> dict:
         "shielded_mixture_return_constrained": shielded_return,
         "shielded_safe_choice_share": shielded_share,
         "final_choice_agreement": history[-1]["agreement"],
-        "expert_fallback_calls": expert.fallback_calls,
+        "expert_fallback_calls": fallback.fallback_calls,
         "times_s": timeit.todict(),
     }
     real_env.close()
