@@ -36,6 +36,7 @@ from recipes.common import (
     mlp_over,
     run_dagger_rounds,
 )
+from recipes.common.evaluation import episode_violations
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
@@ -146,6 +147,7 @@ def run(cfg: DictConfig) -> dict:
     )
     with timeit("eval"), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 30_000)
+        eval_env.append_transform(ViolationCounter.from_cost("cost"))
         rollouts = [
             eval_env.rollout(task.max_episode_steps, mixture, break_when_any_done=True)
             for _ in range(cfg.eval.episodes)
@@ -157,12 +159,13 @@ def run(cfg: DictConfig) -> dict:
         ]
         eval_env.close()
     keep = ["observation", *task.context_keys, "choice", ("next", "reward"), ("next", "cost")]
+    keep.append(("next", "episode_violations"))
     art.save("eval_rollouts.pt", [r.select(*keep) for r in rollouts])
     art.save("eval_rollouts_shielded.pt", [r.select(*keep) for r in shielded_rollouts])
 
     def episode_stats(episodes):
         returns = [float(r["next", "reward"].sum()) for r in episodes]
-        violations = [int((r["next", "cost"] > 0).sum()) for r in episodes]
+        violations = [episode_violations(r) for r in episodes]
         safe_share = float(torch.cat([r["choice"] for r in episodes]).float().mean())
         return sum(returns) / len(returns), violations, safe_share
 
