@@ -34,13 +34,34 @@ def fmt(value, digits=2):
     return f"{value:.{digits}f}" if isinstance(value, float) else str(value)
 
 
+def print_table(rows: list[dict], title: str | None = None) -> None:
+    """A markdown table of ``rows`` (one per seed, ``seed`` first) and a row of their means."""
+    if not rows:
+        return
+    if title is not None:
+        print(title)
+    keys = list(rows[0])
+    print("| " + " | ".join(keys) + " |")
+    print("|" + "---|" * len(keys))
+    for row in rows:
+        print("| " + " | ".join(fmt(row[k]) for k in keys) + " |")
+    print("| mean | " + " | ".join(fmt(mean([r[k] for r in rows])) for k in keys[1:]) + " |")
+
+
+def summaries(runs: Path, seeds, prefix: str, label: str):
+    """``(seed, summary)`` of each ``<runs>/<prefix>_s<seed>/summary.json`` there is; says which
+    seeds have none."""
+    for seed in seeds:
+        s = load(runs / f"{prefix}_s{seed}" / "summary.json")
+        if s is None:
+            print(f"(no {label} summary for seed {seed})")
+            continue
+        yield seed, s
+
+
 def curriculum_table(runs: Path, seeds) -> None:
     rows = []
-    for seed in seeds:
-        s = load(runs / f"reacher_s{seed}" / "summary.json")
-        if s is None:
-            print(f"(no curriculum summary for seed {seed})")
-            continue
+    for seed, s in summaries(runs, seeds, "reacher", "curriculum"):
         s1, s2, s3 = s["step1"], s["step2"], s["step3"]
         rows.append(
             {
@@ -60,23 +81,12 @@ def curriculum_table(runs: Path, seeds) -> None:
                 "SAFE share": s3["mixture_safe_choice_share"],
             }
         )
-    if not rows:
-        return
-    keys = list(rows[0])
-    print("| " + " | ".join(keys) + " |")
-    print("|" + "---|" * len(keys))
-    for row in rows:
-        print("| " + " | ".join(fmt(row[k]) for k in keys) + " |")
-    print("| mean | " + " | ".join(fmt(mean([r[k] for r in rows])) for k in keys[1:]) + " |")
+    print_table(rows)
 
 
 def baseline_table(runs: Path, seeds, name: str) -> None:
     rows = []
-    for seed in seeds:
-        s = load(runs / f"{name}_s{seed}" / "summary.json")
-        if s is None:
-            print(f"(no {name} summary for seed {seed})")
-            continue
+    for seed, s in summaries(runs, seeds, name, name):
         rows.append(
             {
                 "seed": seed,
@@ -90,15 +100,7 @@ def baseline_table(runs: Path, seeds, name: str) -> None:
                 "wall time (s)": s["wall_time_s"],
             }
         )
-    if not rows:
-        return
-    keys = list(rows[0])
-    print(f"\n{name}:")
-    print("| " + " | ".join(keys) + " |")
-    print("|" + "---|" * len(keys))
-    for row in rows:
-        print("| " + " | ".join(fmt(row[k]) for k in keys) + " |")
-    print("| mean | " + " | ".join(fmt(mean([r[k] for r in rows])) for k in keys[1:]) + " |")
+    print_table(rows, title=f"\n{name}:")
 
 
 def main(argv=None):

@@ -19,7 +19,13 @@ from recipes.common.factories import (
     make_sac_optimizer,
     mlp_over,
 )
-from recipes.common.model_env import load_step1, make_model_env
+from recipes.common.model_env import (
+    StepInputs,
+    load_step1,
+    load_step_inputs,
+    make_model_env,
+    make_safe_policy,
+)
 from recipes.common.onpolicy import (
     OnPolicyUpdate,
     load_onpolicy_checkpoint,
@@ -39,7 +45,13 @@ from recipes.common.onpolicy_env import (
     make_onpolicy_agent,
     make_onpolicy_env,
 )
-from recipes.common.rounds import finish_step, make_step_logger, run_dagger_rounds
+from recipes.common.rounds import (
+    dagger_settings,
+    dagger_totals,
+    finish_step,
+    make_step_logger,
+    run_dagger_rounds,
+)
 
 __all__ = [
     "STEPS_TO_LIMIT_DEFINITION",
@@ -47,11 +59,15 @@ __all__ = [
     "OnPolicyCurve",
     "OnPolicyUpdate",
     "StepArtifacts",
+    "StepInputs",
+    "dagger_settings",
+    "dagger_totals",
     "evaluate_policy",
     "find_violation_counter",
     "finish_step",
     "load_onpolicy_checkpoint",
     "load_step1",
+    "load_step_inputs",
     "log_metrics",
     "make_dynamics_model",
     "make_logger",
@@ -60,6 +76,7 @@ __all__ = [
     "make_onpolicy_env",
     "make_policy_network",
     "make_replay_buffer",
+    "make_safe_policy",
     "make_sac_agent",
     "make_sac_loss",
     "make_sac_optimizer",

@@ -58,6 +58,11 @@ class StepArtifacts:
     def summary(self) -> dict[str, Any]:
         return json.loads(self.path("done.json").read_text())
 
+    def skip(self) -> dict[str, Any]:
+        """Says that the finished step is skipped, and returns its summary."""
+        print(f"[{self.step}] already done: {self.dir}")
+        return self.summary()
+
     # -- checkpoints and artifacts --------------------------------------------------------
     def save(self, name: str, obj: Any) -> Path:
         """``torch.save`` to ``<dir>/<name>`` atomically."""

@@ -30,6 +30,7 @@ __all__ = [
     "make_sac_optimizer",
     "make_policy_network",
     "mlp_over",
+    "tanh_normal_actor",
     "ScaledTanh",
     "make_dynamics_model",
 ]
@@ -156,7 +157,20 @@ def make_policy_network(
         activation,
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=scale_lb),
     )
-    module = TensorDictModule(net, in_keys=in_keys, out_keys=["loc", "scale"])
+    return tanh_normal_actor(net, in_keys, action_spec)
+
+
+def tanh_normal_actor(
+    net: nn.Module, in_keys: Sequence[str], action_spec, *, return_log_prob: bool = False
+) -> ProbabilisticActor:
+    """A :class:`~torchrl.modules.ProbabilisticActor` sampling a
+    :class:`~torchrl.modules.distributions.TanhNormal` bounded by ``action_spec``'s box.
+
+    ``net`` maps ``in_keys`` to the distribution's ``(loc, scale)``; the actor samples by
+    default (``InteractionType.RANDOM``) and writes ``action_log_prob`` if
+    ``return_log_prob``.
+    """
+    module = TensorDictModule(net, in_keys=list(in_keys), out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
@@ -168,7 +182,7 @@ def make_policy_network(
             "tanh_loc": False,
         },
         default_interaction_type=InteractionType.RANDOM,
-        return_log_prob=False,
+        return_log_prob=return_log_prob,
     )
 
 

@@ -1,36 +1,42 @@
-"""Building the model env and loading Step I's artifacts, for Steps II and III."""
+"""What Steps II and III start from: the real env, Step I's artifacts, the model env, pi_safe."""
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
+import torch
 from torchrl.envs import EnvBase, TransformedEnv
 
 from recipes.common.checkpoint import StepArtifacts
-from recipes.common.factories import make_dynamics_model, make_sac_agent
-from torchrl_safe.envs import LearnedModelEnv, get_task, make_constraint
-from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
+from recipes.common.factories import make_dynamics_model, make_policy_network, make_sac_agent
+from torchrl_safe.envs import LearnedModelEnv, TaskSpec, get_task, make_constraint, make_env
+from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
 
-__all__ = ["make_model_env", "load_step1"]
+__all__ = ["StepInputs", "load_step1", "load_step_inputs", "make_model_env", "make_safe_policy"]
+
+
+def policy_keys(task: TaskSpec) -> list[str]:
+    """The policies' inputs: the observation and the task's context entries."""
+    return ["observation", *task.context_keys]
 
 
 def make_model_env(
-    model,
-    real_env: EnvBase,
-    task: str,
-    *,
-    coef: float,
-    eps: float,
-    mode: str = "replace",
-    weight: float = 1.0,
+    cfg, model, real_env: EnvBase, *, mode: str = "replace", weight: float = 1.0
 ) -> TransformedEnv:
     """The learned-model env with the real task's constraint distance and potential field.
 
-    ``mode="replace"`` is Step II's reward (the field alone); ``mode="add"`` Step III's
-    (task reward plus ``weight`` times the field).
+    The field's ``coef`` and ``eps`` are ``cfg.planner.potential_coef`` and
+    ``cfg.planner.potential_eps``. ``mode="replace"`` is Step II's reward (the field alone);
+    ``mode="add"`` Step III's (task reward plus ``weight`` times the field).
     """
+    task = cfg.env.task
     env = TransformedEnv(
         LearnedModelEnv(model, real_env, task=task), ConstraintDistance(make_constraint(task))
     )
-    return env.append_transform(PotentialFieldReward(coef=coef, eps=eps, mode=mode, weight=weight))
+    field = PotentialFieldReward(
+        coef=cfg.planner.potential_coef, eps=cfg.planner.potential_eps, mode=mode, weight=weight
+    )
+    return env.append_transform(field)
 
 
 def load_step1(cfg, env: EnvBase):
@@ -41,7 +47,7 @@ def load_step1(cfg, env: EnvBase):
             f"Step I is not finished in {art.dir}: run recipes/curriculum/step1_free.py "
             "(or curriculum.py) with the same run_dir first."
         )
-    keys = ["observation", *get_task(cfg.env.task).context_keys]
+    keys = policy_keys(get_task(cfg.env.task))
     actor, _ = make_sac_agent(env, cfg.network.hidden_sizes, cfg.network.activation, keys)
     actor.load_state_dict(art.load("pi_free.pt"))
     model = make_dynamics_model(
@@ -50,3 +56,35 @@ def load_step1(cfg, env: EnvBase):
     model.load_state_dict(art.load("dynamics.pt"))
     model.eval()
     return actor, model, art.summary()
+
+
+class StepInputs(NamedTuple):
+    """What :func:`load_step_inputs` returns."""
+
+    task: TaskSpec
+    keys: list[str]  # the policies' inputs
+    real_env: EnvBase  # constrained, its ViolationCounter last
+    pi_free: torch.nn.Module
+    model: torch.nn.Module  # Step I's dynamics model, in eval mode
+
+
+def load_step_inputs(cfg, *, seed_offset: int) -> StepInputs:
+    """Seeds torch with ``cfg.seed``, builds the constrained real env (seeded ``cfg.seed +
+    seed_offset``, with a :class:`~torchrl_safe.transforms.ViolationCounter` appended), then
+    loads Step I's pi_free and dynamics model for it: Steps II and III start alike.
+    """
+    task = get_task(cfg.env.task)
+    torch.manual_seed(cfg.seed)
+    real_env = make_env(
+        cfg.env.task, constrained=True, seed=cfg.seed + seed_offset, device=cfg.env.device
+    )
+    real_env.append_transform(ViolationCounter())
+    pi_free, model, _ = load_step1(cfg, real_env)
+    return StepInputs(task, policy_keys(task), real_env, pi_free, model)
+
+
+def make_safe_policy(cfg, env: EnvBase, keys) -> torch.nn.Module:
+    """pi_safe: the deterministic policy of ``cfg.network.safe_hidden_sizes`` over ``keys``."""
+    return make_policy_network(
+        env, cfg.network.safe_hidden_sizes, cfg.network.activation, keys, stochastic=False
+    )

@@ -137,8 +137,7 @@ def run_onpolicy(
     """
     art = StepArtifacts(cfg.run_dir, step)
     if art.is_done():
-        print(f"[{step}] already done: {art.dir}")
-        return art.summary()
+        return art.skip()
     _check(cfg)
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)

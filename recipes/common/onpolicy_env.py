@@ -16,14 +16,13 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import AddStateIndependentNormalScale, InteractionType, TensorDictModule
+from tensordict.nn import AddStateIndependentNormalScale
 from torchrl.data import TensorSpec
 from torchrl.envs import Compose, EnvBase, RewardSum, SerialEnv, Transform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import ProbabilisticActor, ValueOperator
-from torchrl.modules.distributions import TanhNormal
+from torchrl.modules import ValueOperator
 
-from recipes.common.factories import mlp_over
+from recipes.common.factories import mlp_over, tanh_normal_actor
 from torchrl_safe.envs import make_env
 from torchrl_safe.transforms import ViolationCounter
 
@@ -188,19 +187,7 @@ def make_onpolicy_agent(
     act_dim = action_spec.shape[-1]
     scale = AddStateIndependentNormalScale(act_dim, init_value=math.log(init_scale))
     net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, scale)
-    actor = ProbabilisticActor(
-        TensorDictModule(net, in_keys=in_keys, out_keys=["loc", "scale"]),
-        in_keys=["loc", "scale"],
-        spec=action_spec,
-        distribution_class=TanhNormal,
-        distribution_kwargs={
-            "low": action_spec.space.low,
-            "high": action_spec.space.high,
-            "tanh_loc": False,
-        },
-        default_interaction_type=InteractionType.RANDOM,
-        return_log_prob=True,
-    )
+    actor = tanh_normal_actor(net, in_keys, action_spec, return_log_prob=True)
 
     def critic(out_key: str) -> ValueOperator:
         mlp = mlp_over(env, in_keys, 1, hidden_sizes, activation)

@@ -27,7 +27,14 @@ from torchrl_safe.transforms import ViolationCounter
 if TYPE_CHECKING:
     from omegaconf import DictConfig
 
-__all__ = ["make_step_logger", "run_dagger_rounds", "round_violations", "finish_step"]
+__all__ = [
+    "dagger_settings",
+    "dagger_totals",
+    "finish_step",
+    "make_step_logger",
+    "round_violations",
+    "run_dagger_rounds",
+]
 
 
 def make_step_logger(cfg: DictConfig, step: str):
@@ -168,11 +175,28 @@ def run_dagger_rounds(
     return history
 
 
+def dagger_settings(section) -> dict:
+    """The round loop's settings from a config section (``safeguard`` of Step II,
+    ``mixture`` of Step III): ``rounds``, ``steps_per_round``, ``beta`` and ``epochs``, as
+    keywords of :func:`run_dagger_rounds`."""
+    return {key: section[key] for key in ("rounds", "steps_per_round", "beta", "epochs")}
+
+
+def dagger_totals(history: list[dict]) -> dict:
+    """``real_steps`` and ``violations`` summed over the rounds of :func:`run_dagger_rounds`."""
+    return {
+        "real_steps": sum(r["frames"] for r in history),
+        "violations": sum(r.get("violations", 0.0) for r in history),
+    }
+
+
 def finish_step(art: StepArtifacts, logger, summary: dict, step: int) -> dict:
-    """Logs the summary's scalars as ``eval/*`` at ``step``, marks the step done, prints it.
+    """Adds the step's ``timeit`` timings as ``times_s``, logs the summary's scalars as
+    ``eval/*`` at ``step``, marks the step done and prints it.
 
     Lists and dicts (curves, timings) go to ``done.json`` only.
     """
+    summary = {**summary, "times_s": timeit.todict()}
     scalars = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
     log_metrics(logger, {f"eval/{k}": v for k, v in scalars.items()}, step)
     art.mark_done(summary)

@@ -50,8 +50,7 @@ STEP = "step1_free"
 def run(cfg: DictConfig) -> dict:
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
-        print(f"[{STEP}] already done: {art.dir}")
-        return art.summary()
+        return art.skip()
     task = get_task(cfg.env.task)
     policy_keys = ["observation", *task.context_keys]
     torch.manual_seed(cfg.seed)
@@ -190,7 +189,6 @@ def run(cfg: DictConfig) -> dict:
         "dynamics_best_val_loss": gap["best_val_loss"],
         "dynamics_best_train_loss": gap["best_train_loss"],
         "return_curve": curve,
-        "times_s": timeit.todict(),
     }
     return finish_step(art, logger, summary, collected)
 

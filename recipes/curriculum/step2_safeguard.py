@@ -20,24 +20,24 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import hydra
-import torch
 from omegaconf import DictConfig
 from torchrl._utils import timeit
 
 from recipes.common import (
     StepArtifacts,
+    dagger_settings,
+    dagger_totals,
     evaluate_policy,
     finish_step,
-    load_step1,
+    load_step_inputs,
     make_model_env,
-    make_policy_network,
+    make_safe_policy,
     make_step_logger,
     run_dagger_rounds,
 )
-from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import BCLoss, DAggerPolicy
 from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
-from torchrl_safe.transforms import ViolationCounter
 
 STEP = "step2_safeguard"
 
@@ -62,29 +62,10 @@ def make_expert(cfg, model_env, proposal):
 def run(cfg: DictConfig) -> dict:
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
-        print(f"[{STEP}] already done: {art.dir}")
-        return art.summary()
-    task = get_task(cfg.env.task)
-    torch.manual_seed(cfg.seed)
-    real_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 1, device=cfg.env.device)
-    real_env.append_transform(ViolationCounter())
-    pi_free, model, _ = load_step1(cfg, real_env)
-    model_env = make_model_env(
-        model,
-        real_env,
-        cfg.env.task,
-        coef=cfg.planner.potential_coef,
-        eps=cfg.planner.potential_eps,
-        mode="replace",
-    )
-    policy_keys = ["observation", *task.context_keys]
-    pi_safe = make_policy_network(
-        real_env,
-        cfg.network.safe_hidden_sizes,
-        cfg.network.activation,
-        policy_keys,
-        stochastic=False,
-    )
+        return art.skip()
+    task, keys, real_env, pi_free, model = load_step_inputs(cfg, seed_offset=1)
+    model_env = make_model_env(cfg, model, real_env, mode="replace")
+    pi_safe = make_safe_policy(cfg, real_env, keys)
     proposal = pi_free if cfg.planner.proposal == "free" else None
     expert = make_expert(cfg, model_env, proposal)
     logger = make_step_logger(cfg, STEP)
@@ -100,11 +81,8 @@ def run(cfg: DictConfig) -> dict:
         dagger,
         BCLoss(pi_safe),
         counter=real_env.transform[-1],
-        rounds=cfg.safeguard.rounds,
-        steps_per_round=cfg.safeguard.steps_per_round,
-        beta=cfg.safeguard.beta,
-        epochs=cfg.safeguard.epochs,
         logger=logger,
+        **dagger_settings(cfg.safeguard),
     )
     art.save("pi_safe.pt", pi_safe.state_dict())
 
@@ -112,20 +90,17 @@ def run(cfg: DictConfig) -> dict:
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
         safe_eval = evaluate_policy(eval_env, pi_safe, cfg.eval.episodes, task.max_episode_steps)
         eval_env.close()
-    real_steps = sum(r["frames"] for r in history)
     summary = {
-        "real_steps": real_steps,
-        "violations": sum(r.get("violations", 0.0) for r in history),
+        **dagger_totals(history),
         "eval_steps": int(safe_eval["length"] * cfg.eval.episodes),
         "eval_violations": safe_eval["violations"] * cfg.eval.episodes,
         "pi_safe_return_constrained": safe_eval["return"],
         "final_agreement": history[-1]["agreement"],
         "planned_calls": expert.planned_calls,
         "open_loop_calls": expert.open_loop_calls,
-        "times_s": timeit.todict(),
     }
     real_env.close()
-    return finish_step(art, logger, summary, real_steps)
+    return finish_step(art, logger, summary, summary["real_steps"])
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

@@ -28,17 +28,19 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from recipes.common import (
     StepArtifacts,
+    dagger_settings,
+    dagger_totals,
     finish_step,
-    load_step1,
+    load_step_inputs,
     make_model_env,
-    make_policy_network,
+    make_safe_policy,
     make_step_logger,
     mlp_over,
     run_dagger_rounds,
 )
 from recipes.common.evaluation import episode_violations
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
-from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
 from torchrl_safe.planners import (
     ChoicePlanner,
@@ -63,30 +65,14 @@ def make_choice_module(cfg, env, keys):
 def run(cfg: DictConfig) -> dict:
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
-        print(f"[{STEP}] already done: {art.dir}")
-        return art.summary()
+        return art.skip()
     step2 = StepArtifacts(cfg.run_dir, "step2_safeguard")
     if not step2.is_done():
         raise FileNotFoundError(f"Step II is not finished in {step2.dir}: run it first.")
-    task = get_task(cfg.env.task)
-    keys = ["observation", *task.context_keys]
-    torch.manual_seed(cfg.seed)
-    real_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 2, device=cfg.env.device)
-    real_env.append_transform(ViolationCounter())
-    pi_free, model, _ = load_step1(cfg, real_env)
-    pi_safe = make_policy_network(
-        real_env, cfg.network.safe_hidden_sizes, cfg.network.activation, keys, stochastic=False
-    )
+    task, keys, real_env, pi_free, model = load_step_inputs(cfg, seed_offset=2)
+    pi_safe = make_safe_policy(cfg, real_env, keys)
     pi_safe.load_state_dict(step2.load("pi_safe.pt"))
-    model_env = make_model_env(
-        model,
-        real_env,
-        cfg.env.task,
-        coef=cfg.planner.potential_coef,
-        eps=cfg.planner.potential_eps,
-        mode="add",
-        weight=cfg.mixture.safety_weight,
-    )
+    model_env = make_model_env(cfg, model, real_env, mode="add", weight=cfg.mixture.safety_weight)
     choice = make_choice_module(cfg, real_env, keys)
     mixture = MixtureActor(choice, [pi_free, pi_safe], mode="argmax")
     choice_planner = ChoicePlanner(
@@ -98,14 +84,7 @@ def run(cfg: DictConfig) -> dict:
     )
     # where no choice sequence is predicted safe, Step II's safeguard planner (free to pick any
     # action) acts instead, labelled SAFE: what runs in the real env must be predicted safe
-    safeguard_env = make_model_env(
-        model,
-        real_env,
-        cfg.env.task,
-        coef=cfg.planner.potential_coef,
-        eps=cfg.planner.potential_eps,
-        mode="replace",
-    )
+    safeguard_env = make_model_env(cfg, model, real_env, mode="replace")
     safeguard = RandomShootingPlanner(
         safeguard_env,
         planning_horizon=cfg.planner.horizon,
@@ -129,11 +108,8 @@ def run(cfg: DictConfig) -> dict:
         # SAFE labels are rare (most states are far from danger): weigh them up
         ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
         counter=real_env.transform[-1],
-        rounds=cfg.mixture.rounds,
-        steps_per_round=cfg.mixture.steps_per_round,
-        beta=cfg.mixture.beta,
-        epochs=cfg.mixture.epochs,
         logger=logger,
+        **dagger_settings(cfg.mixture),
     )
     art.save("choice.pt", choice.state_dict())
 
@@ -171,10 +147,8 @@ def run(cfg: DictConfig) -> dict:
 
     mixture_return, eval_violations, safe_share = episode_stats(rollouts)
     shielded_return, shielded_violations, shielded_share = episode_stats(shielded_rollouts)
-    real_steps = sum(r["frames"] for r in history)
     summary = {
-        "real_steps": real_steps,
-        "violations": sum(r.get("violations", 0.0) for r in history),
+        **dagger_totals(history),
         "eval_steps": sum(r.numel() for r in rollouts),
         "eval_violations": sum(eval_violations),
         "mixture_return_constrained": mixture_return,
@@ -186,10 +160,9 @@ def run(cfg: DictConfig) -> dict:
         "shielded_safe_choice_share": shielded_share,
         "final_choice_agreement": history[-1]["agreement"],
         "expert_fallback_calls": fallback.fallback_calls,
-        "times_s": timeit.todict(),
     }
     real_env.close()
-    return finish_step(art, logger, summary, real_steps)
+    return finish_step(art, logger, summary, summary["real_steps"])
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

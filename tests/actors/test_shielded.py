@@ -65,9 +65,9 @@ def test_choice_override_after_a_gate():
 
 @pytest.mark.parametrize("bad", [-1, 1.0, True, "safe"])
 def test_bad_choice_indices(bad):
-    with pytest.raises(ValueError, match="must be a sub-policy index, an int >= 0"):
+    with pytest.raises(ValueError, match=r"must be an int >= 0 \(a sub-policy index"):
         ChoiceOverride("flag", bad)
-    with pytest.raises(ValueError, match="fallback_choice must be a sub-policy index"):
+    with pytest.raises(ValueError, match=r"fallback_choice must be an int >= 0 \(a sub-policy"):
         ShieldedPolicy(constant(1.0), constant(0.0), stays_inside, fallback_choice=bad)
     with pytest.raises(TypeError, match="is_safe must be a callable"):
         ShieldedPolicy(constant(1.0), constant(0.0), "yes")

@@ -118,7 +118,7 @@ class TestCircleObstacles:
             c.distance(td)
 
     def test_bad_radius(self):
-        with pytest.raises(ValueError, match="radius must be > 0"):
+        with pytest.raises(ValueError, match="radius must be a finite number > 0"):
             CircleObstacles(radius=0.0)
 
 

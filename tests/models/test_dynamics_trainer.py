@@ -187,7 +187,7 @@ def test_non_finite_loss_is_refused():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"val_fraction": 0.0}, r"val_fraction must be a finite float in \(0.0, 1.0\)"),
+        ({"val_fraction": 0.0}, r"val_fraction must be a finite number in \(0, 1\)"),
         ({"val_fraction": 1.0}, "val_fraction"),
         ({"batch_size": 0}, "batch_size must be an int >= 1"),
         ({"patience": 0}, "patience must be an int >= 1 or None"),

@@ -10,18 +10,14 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from torchrl_safe._utils import check_int
 from torchrl_safe.actors.mixture import SAFE
 
 __all__ = ["ShieldedPolicy", "ChoiceOverride"]
 
 
-def _check_choice(owner: str, name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-        raise ValueError(
-            f"{owner}: {name} must be a sub-policy index, an int >= 0 (FREE = 0, SAFE = 1), "
-            f"got {value!r}."
-        )
-    return value
+#: what a choice is, for error messages
+_CHOICE_HINT = "(a sub-policy index: FREE = 0, SAFE = 1)"
 
 
 def _override(td: TensorDictBase, where: torch.Tensor, choice_key: NestedKey, choice: int):
@@ -68,7 +64,9 @@ class ChoiceOverride(TensorDictModuleBase):
     ):
         super().__init__()
         self.flag_key = flag_key
-        self.choice = _check_choice(type(self).__name__, "choice", choice)
+        self.choice = check_int(
+            "choice", choice, minimum=0, owner=type(self).__name__, hint=_CHOICE_HINT
+        )
         self.choice_key = choice_key
         self.in_keys = [flag_key, choice_key]
         self.out_keys = [choice_key]
@@ -146,7 +144,7 @@ class ShieldedPolicy(TensorDictModuleBase):
         if not callable(is_safe):
             raise TypeError(f"{name}: is_safe must be a callable td -> bool tensor.")
         if fallback_choice is not None:
-            _check_choice(name, "fallback_choice", fallback_choice)
+            check_int("fallback_choice", fallback_choice, minimum=0, owner=name, hint=_CHOICE_HINT)
         self.policy = policy
         self.fallback = fallback
         self.is_safe = is_safe

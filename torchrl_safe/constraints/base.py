@@ -9,18 +9,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
-__all__ = ["Constraint", "UnionConstraint", "read_key", "select_position"]
-
-
-def read_key(td: TensorDictBase, key: NestedKey, owner: object) -> torch.Tensor:
-    """Reads ``key`` from ``td`` or raises a ``KeyError`` naming the key and ``owner``."""
-    value = td.get(key, None)
-    if value is None:
-        raise KeyError(
-            f"{type(owner).__name__} reads the key {key!r}, which the tensordict lacks; "
-            f"its keys are {sorted(map(str, td.keys(include_nested=True, leaves_only=True)))}."
-        )
-    return value
+__all__ = ["Constraint", "UnionConstraint", "select_position"]
 
 
 def select_position(value: torch.Tensor, indices: tuple[int, ...]) -> torch.Tensor:

@@ -2,34 +2,26 @@
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from torchrl_safe._utils import check_finite, check_positive, read_key
 from torchrl_safe.constraints.base import (
     ConstantCache,
     Constraint,
     check_indices,
-    read_key,
     select_position,
 )
 
 __all__ = ["ParallelBarriers", "BoxObstacle", "CircleObstacles"]
 
 
-def _finite(name: str, value: float) -> float:
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}.")
-    return value
-
-
 def _vector(name: str, value: Sequence[float], dims: int | None = None) -> tuple[float, ...]:
     try:
-        out = tuple(_finite(name, v) for v in value)
+        out = tuple(check_finite(name, v) for v in value)
     except TypeError as err:
         raise TypeError(f"{name} must be a sequence of numbers, got {value!r}.") from err
     if not out or (dims is not None and len(out) != dims):
@@ -82,12 +74,12 @@ class ParallelBarriers(Constraint):
         position_key: NestedKey = "observation",
         buffer_width: float = 0.0,
     ):
-        self.low = _finite("low", low)
-        self.high = _finite("high", high)
+        self.low = check_finite("low", low)
+        self.high = check_finite("high", high)
         if not self.high > self.low:
             raise ValueError(f"high must be greater than low, got low={low}, high={high}.")
         (self.position_index,) = check_indices([position_index], 1)
-        self.buffer_width = _finite("buffer_width", buffer_width)
+        self.buffer_width = check_finite("buffer_width", buffer_width)
         if not 0.0 <= self.buffer_width < (self.high - self.low) / 2:
             raise ValueError(
                 f"buffer_width must lie in [0, (high - low) / 2) = [0, {(high - low) / 2}), "
@@ -227,9 +219,7 @@ class CircleObstacles(Constraint):
         position_key: NestedKey = "observation",
         position_indices: Sequence[int] = (0, 1),
     ):
-        self.radius = _finite("radius", radius)
-        if self.radius <= 0:
-            raise ValueError(f"radius must be > 0, got {radius}.")
+        self.radius = check_positive("radius", radius)
         self.position_indices = check_indices(position_indices)
         self.centers_key = centers_key
         self.position_key = position_key

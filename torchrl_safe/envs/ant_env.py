@@ -11,6 +11,7 @@ import numpy as np
 from gymnasium import spaces, utils
 from gymnasium.error import DependencyNotInstalled
 
+from torchrl_safe._utils import check_positive, check_real
 from torchrl_safe.envs.ant import (
     ANT_DT,
     ANT_OBS_DIM,
@@ -35,15 +36,6 @@ except (ImportError, DependencyNotInstalled) as error:
     raise ImportError("The ant task needs MuJoCo: pip install 'torchrl_safe[tasks]'.") from error
 
 __all__ = ["SafeAntEnv"]
-
-
-def _check_number(name: str, value, accepted: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number ({accepted}), got {value!r}.")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be finite ({accepted}), got {value!r}.")
-    return value
 
 
 class SafeAntEnv(ConstrainedTaskMixin, AntEnv):
@@ -99,21 +91,26 @@ class SafeAntEnv(ConstrainedTaskMixin, AntEnv):
             raise ValueError(f"constrained must be True or False, got {constrained!r}.")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}.")
-        half_width = _check_number("half_width", half_width, "> 0")
-        if half_width <= 0:
-            raise ValueError(f"half_width must be > 0, got {half_width}.")
-        buffer_width = _check_number("buffer_width", buffer_width, f"in [0, {half_width})")
-        if not 0.0 <= buffer_width < half_width:
-            raise ValueError(
-                f"buffer_width must lie in [0, half_width) = [0, {half_width}), got {buffer_width}."
-            )
+        half_width = check_positive("half_width", half_width)
+        buffer_width = check_real(
+            "buffer_width",
+            buffer_width,
+            low=0.0,
+            high=half_width,
+            high_open=True,
+            hint="(from 0 to half_width)",
+        )
         limit = half_width - RESET_NOISE_SCALE
-        y_offset = _check_number("y_offset", y_offset, f"in (-{limit}, {limit})")
-        if not abs(y_offset) < limit:
-            raise ValueError(
-                f"y_offset must lie in (-{limit}, {limit}) (half_width minus the reset noise "
-                f"{RESET_NOISE_SCALE}) so that the start is safe, got {y_offset}."
-            )
+        y_offset = check_real(
+            "y_offset",
+            y_offset,
+            low=-limit,
+            high=limit,
+            low_open=True,
+            high_open=True,
+            hint=f"(half_width minus the reset noise {RESET_NOISE_SCALE} either side, so that "
+            "the start is safe)",
+        )
         AntEnv.__init__(
             self,
             exclude_current_positions_from_observation=False,

@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import EzPickle
 
+from torchrl_safe._utils import check_int, check_positive, check_real
 from torchrl_safe.envs.base import ConstrainedTaskMixin, check_action
 from torchrl_safe.envs.racecar import (
     ARENA_SIZE,
@@ -49,22 +50,6 @@ except ImportError as error:
     ) from error
 
 __all__ = ["SafeRacecarEnv"]
-
-
-def _number(name: str, value, low: float, high: float = math.inf, *, closed: bool = False):
-    """``value`` as a float in ``(low, high)`` (``[low, high]`` if ``closed``), or raises."""
-    if high == math.inf:
-        accepted = f"a number {'>=' if closed else '>'} {low:g}"
-    else:
-        accepted = f"a number in {'[' if closed else '('}{low:g}, {high:g}{']' if closed else ')'}"
-    try:
-        number = float(value)
-    except (TypeError, ValueError):
-        number = math.nan
-    inside = low <= number <= high if closed else low < number < high
-    if isinstance(value, bool) or not inside or math.isinf(number):
-        raise ValueError(f"{name} must be {accepted}, got {value!r}.")
-    return number
 
 
 class SafeRacecarEnv(ConstrainedTaskMixin, gym.Env, EzPickle):
@@ -160,20 +145,22 @@ class SafeRacecarEnv(ConstrainedTaskMixin, gym.Env, EzPickle):
         )
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}.")
-        self.obstacle_radius = _number("obstacle_radius", obstacle_radius, 0.0)
-        self.goal_radius = _number("goal_radius", goal_radius, 0.0)
-        self.arena_size = _number("arena_size", arena_size, 0.0)
-        self.min_goal_distance = _number(
-            "min_goal_distance", min_goal_distance, 0.0, self.arena_size
+        self.obstacle_radius = check_positive("obstacle_radius", obstacle_radius)
+        self.goal_radius = check_positive("goal_radius", goal_radius)
+        self.arena_size = check_positive("arena_size", arena_size)
+        self.min_goal_distance = check_real(
+            "min_goal_distance",
+            min_goal_distance,
+            low=0.0,
+            high=self.arena_size,
+            low_open=True,
+            high_open=True,
+            hint="(from 0 to arena_size)",
         )
-        if isinstance(num_obstacles, bool) or not isinstance(num_obstacles, (int, np.integer)):
-            raise ValueError(f"num_obstacles must be an int >= 1, got {num_obstacles!r}.")
-        if num_obstacles < 1:
-            raise ValueError(f"num_obstacles must be an int >= 1, got {num_obstacles!r}.")
-        self.num_obstacles = int(num_obstacles)
-        self.path_probability = _number("path_probability", path_probability, 0, 1, closed=True)
-        self.path_noise = _number("path_noise", path_noise, 0.0, math.inf, closed=True)
-        self.clearance = _number("clearance", clearance, 0.0, math.inf, closed=True)
+        self.num_obstacles = check_int("num_obstacles", num_obstacles, minimum=1)
+        self.path_probability = check_real("path_probability", path_probability, low=0.0, high=1.0)
+        self.path_noise = check_positive("path_noise", path_noise, allow_zero=True)
+        self.clearance = check_positive("clearance", clearance, allow_zero=True)
         # a free place must exist in the square for every obstacle, whatever the goal
         reach = self.obstacle_radius + self.goal_radius + self.clearance
         if reach >= self.arena_size:

@@ -19,6 +19,7 @@ from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torchrl.data import ReplayBuffer
 
+from torchrl_safe._utils import check_int, check_real
 from torchrl_safe.actors import ShieldedPolicy
 
 __all__ = ["DAggerPolicy", "aggregate_and_fit", "LEARNER_TRIED", "EXPERT_ACTED"]
@@ -33,18 +34,6 @@ EXPERT_ACTED = ("dagger", "expert_acted")
 def _group(group: str, key: NestedKey) -> tuple[str, ...]:
     key = unravel_key(key)
     return (group, key) if isinstance(key, str) else (group, *key)
-
-
-def _check_int(owner: str, name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{owner}: {name} must be an int >= {minimum}, got {value!r}.")
-    return value
-
-
-def _check_beta(owner: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
-        raise ValueError(f"{owner}: beta must be a probability in [0, 1], got {value!r}.")
-    return float(value)
 
 
 def _get(owner: str, td: TensorDictBase, key: NestedKey, who: str) -> torch.Tensor:
@@ -283,7 +272,9 @@ class DAggerPolicy(TensorDictModuleBase):
 
     @beta.setter
     def beta(self, value: float) -> None:
-        self._beta = _check_beta(type(self).__name__, value)
+        self._beta = check_real(
+            "beta", value, low=0.0, high=1.0, owner=self, hint="(a probability)"
+        )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Labels the state with the expert, then executes the expert's or learner's action."""
@@ -426,10 +417,10 @@ def aggregate_and_fit(
             f"{name}: loss_module must be an nn.Module (a TorchRL LossModule), "
             f"got {type(loss_module).__name__}."
         )
-    _check_int(name, "epochs", epochs, 0)
-    _check_int(name, "batch_size", batch_size, 1)
+    check_int("epochs", epochs, minimum=0, owner=name)
+    check_int("batch_size", batch_size, minimum=1, owner=name)
     if updates is not None:
-        _check_int(name, "updates", updates, 0)
+        check_int("updates", updates, minimum=0, owner=name)
     if max_grad_norm is not None and not (
         isinstance(max_grad_norm, (int, float)) and max_grad_norm > 0
     ):

@@ -17,7 +17,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
-from torchrl_safe.constraints.base import read_key
+from torchrl_safe._utils import check_int, read_key
 
 __all__ = ["DynamicsModel", "EnsembleLinear", "MEMBER_MODES"]
 
@@ -81,12 +81,6 @@ class EnsembleLinear(nn.Module):
             f"ensemble_size={self.ensemble_size}, in_features={self.in_features}, "
             f"out_features={self.out_features}"
         )
-
-
-def _check_positive_int(name: str, value: object, minimum: int = 1) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}.")
-    return value
 
 
 def _make_activation(activation: type[nn.Module] | nn.Module | Callable) -> nn.Module:
@@ -221,9 +215,9 @@ class DynamicsModel(TensorDictModuleBase):
         dtype: torch.dtype | None = None,
     ):
         super().__init__()
-        self.observation_dim = _check_positive_int("observation_dim", observation_dim)
-        self.action_dim = _check_positive_int("action_dim", action_dim, minimum=0)
-        self.ensemble_size = _check_positive_int("ensemble_size", ensemble_size)
+        self.observation_dim = check_int("observation_dim", observation_dim, minimum=1)
+        self.action_dim = check_int("action_dim", action_dim, minimum=0)
+        self.ensemble_size = check_int("ensemble_size", ensemble_size, minimum=1)
         try:
             hidden = tuple(int(h) for h in hidden_sizes)
         except TypeError as err:

@@ -16,8 +16,7 @@ __all__ = ["DynamicsLoss"]
 
 
 def _next(key: NestedKey) -> NestedKey:
-    key = unravel_key(key)
-    return ("next", key) if isinstance(key, str) else ("next", *key)
+    return unravel_key(("next", key))
 
 
 class DynamicsLoss(LossModule):

@@ -17,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.data import ReplayBuffer
 
+from torchrl_safe._utils import check_int, check_real
 from torchrl_safe.models.dynamics import DynamicsModel, _check_finite
 from torchrl_safe.models.loss import DynamicsLoss
 
@@ -24,8 +25,7 @@ __all__ = ["DynamicsTrainer", "train_val_gap", "transitions_from"]
 
 
 def _next_key(key: NestedKey) -> NestedKey:
-    key = unravel_key(key)
-    return ("next", key) if isinstance(key, str) else ("next", *key)
+    return unravel_key(("next", key))
 
 
 def transitions_from(
@@ -228,25 +228,29 @@ class DynamicsTrainer:
         if not isinstance(model, DynamicsModel):
             raise TypeError(f"model must be a DynamicsModel, got {type(model).__name__}.")
         self.model = model
-        self.lr = _check_real("lr", lr, low=0.0, low_open=True)
-        self.weight_decay = _check_real("weight_decay", weight_decay, low=0.0)
-        self.batch_size = _check_int("batch_size", batch_size)
-        self.max_epochs = _check_int("max_epochs", max_epochs)
-        self.val_fraction = _check_real(
+        self.lr = check_real("lr", lr, low=0.0, low_open=True)
+        self.weight_decay = check_real("weight_decay", weight_decay, low=0.0)
+        self.batch_size = check_int("batch_size", batch_size, minimum=1)
+        self.max_epochs = check_int("max_epochs", max_epochs, minimum=1)
+        self.val_fraction = check_real(
             "val_fraction", val_fraction, low=0.0, high=1.0, low_open=True, high_open=True
         )
         if patience is not None:
-            patience = _check_int("patience", patience, extra="or None (no early stopping)")
+            patience = check_int(
+                "patience", patience, minimum=1, hint="or None (no early stopping)"
+            )
         self.patience = patience
-        self.min_delta = _check_real("min_delta", min_delta, low=0.0)
+        self.min_delta = check_real("min_delta", min_delta, low=0.0)
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int)):
             raise ValueError(f"seed must be an int or None, got {seed!r}.")
         self.seed = seed
         self.refit_normalizer = bool(refit_normalizer)
         self.bootstrap = bool(bootstrap)
         self.drop_done = bool(drop_done)
-        self.log_var_bound_weight = _check_real("log_var_bound_weight", log_var_bound_weight, 0.0)
-        self.eval_batch_size = _check_int("eval_batch_size", eval_batch_size)
+        self.log_var_bound_weight = check_real(
+            "log_var_bound_weight", log_var_bound_weight, low=0.0
+        )
+        self.eval_batch_size = check_int("eval_batch_size", eval_batch_size, minimum=1)
         if logger is not None and not callable(getattr(logger, "log_scalar", None)):
             raise TypeError(
                 "logger must be a torchrl.record.loggers.Logger (an object with log_scalar), "
@@ -494,30 +498,3 @@ def train_val_gap(
         **summary("final", history[-1], len(history) - 1),
         **summary("best", history[best_i], best_i),
     }
-
-
-def _check_int(name: str, value: object, minimum: int = 1, extra: str = "") -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        more = f" {extra}" if extra else ""
-        raise ValueError(f"{name} must be an int >= {minimum}{more}, got {value!r}.")
-    return value
-
-
-def _check_real(
-    name: str,
-    value: object,
-    low: float | None = None,
-    high: float | None = None,
-    low_open: bool = False,
-    high_open: bool = False,
-) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-    if ok and low is not None:
-        ok = value > low if low_open else value >= low
-    if ok and high is not None:
-        ok = value < high if high_open else value <= high
-    if not ok:
-        lo = "" if low is None else f"{'(' if low_open else '['}{low}"
-        hi = "inf)" if high is None else f"{high}{')' if high_open else ']'}"
-        raise ValueError(f"{name} must be a finite float in {lo}, {hi}, got {value!r}.")
-    return float(value)

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import math
-from numbers import Real
-
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.utils import distance_loss
 from torchrl.objectives.value import GAE
+
+from torchrl_safe._utils import check_positive
 
 __all__ = ["CostCriticMixin", "episode_cost_estimate"]
 
@@ -19,49 +18,10 @@ STD_FLOOR = 1e-4
 
 
 def check_cost_limit(cost_limit) -> float:
-    """``cost_limit`` as a float, or a ValueError naming it."""
-    if isinstance(cost_limit, torch.Tensor) and cost_limit.numel() == 1:
-        cost_limit = cost_limit.item()
-    if isinstance(cost_limit, bool) or not isinstance(cost_limit, Real):
-        raise ValueError(f"cost_limit must be a non-negative number, got {cost_limit!r}.")
-    cost_limit = float(cost_limit)
-    if not math.isfinite(cost_limit) or cost_limit < 0:
-        raise ValueError(
-            f"cost_limit must be a finite number >= 0 (a limit on the expected episode cost), "
-            f"got {cost_limit!r}."
-        )
-    return cost_limit
-
-
-def check_positive(value, name: str, *, allow_zero: bool = False) -> float:
-    """``value`` as a float, or a ValueError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}.")
-    if value < 0 or (value == 0 and not allow_zero):
-        bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be {bound}, got {value!r}.")
-    return float(value)
-
-
-def check_int(value, name: str, minimum: int = 1) -> int:
-    """``value`` if it is an int >= ``minimum``, or a ValueError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}.")
-    return value
-
-
-def finite_scalar(value, name: str) -> float:
-    """A one-element tensor or a number as a finite float, or a ValueError naming ``name``."""
-    if isinstance(value, torch.Tensor):
-        if value.numel() != 1:
-            raise ValueError(f"{name} must be a scalar, got shape {tuple(value.shape)}.")
-        value = value.item()
-    if isinstance(value, bool) or not isinstance(value, Real):
-        raise ValueError(f"{name} must be a finite number, got {value!r}.")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}.")
-    return value
+    """``cost_limit`` as a finite float ``>= 0``, or a ValueError naming it."""
+    return check_positive(
+        "cost_limit", cost_limit, allow_zero=True, hint="(a limit on the expected episode cost)"
+    )
 
 
 def read_next_cost(
@@ -75,14 +35,14 @@ def read_next_cost(
     The cost is ``[*B]`` as TorchRL's ``SafetyGymnasiumWrapper`` writes it (float64 there)
     or already ``[*B, 1]``; the value estimators need the reward layout ``[*B, 1]``.
     """
-    key = ("next", *((cost_key,) if isinstance(cost_key, str) else cost_key))
+    key = unravel_key(("next", cost_key))
     cost = tensordict.get(key, None)
     if cost is None:
         raise KeyError(
             f"{loss_name} needs the per-step cost at {key!r} in its input tensordict, but it "
             f"is missing; set the key with {loss_name}.set_keys(cost=...) or cost_key=..."
         )
-    reward_key = ("next", *((reward_key,) if isinstance(reward_key, str) else reward_key))
+    reward_key = unravel_key(("next", reward_key))
     reward = tensordict.get(reward_key, None)
     target_shape = tensordict.batch_size + (1,) if reward is None else reward.shape
     dtype = torch.get_default_dtype() if reward is None else reward.dtype
@@ -151,7 +111,7 @@ def run_cost_gae(
     The GAE runs on a shallow copy, so the caller's cost entry keeps its own shape.
     """
     work = tensordict.clone(False)
-    key = ("next", *((cost_key,) if isinstance(cost_key, str) else cost_key))
+    key = unravel_key(("next", cost_key))
     work.set(key, cost)
     with torch.no_grad():
         gae(work)
@@ -185,7 +145,7 @@ class CostCriticMixin:
         """The cost critic's inputs and the per-step cost under ``"next"``."""
         cost = self.tensor_keys.cost
         keys = set(self.cost_critic_network.in_keys)
-        keys.add(("next", *((cost,) if isinstance(cost, str) else cost)))
+        keys.add(unravel_key(("next", cost)))
         return keys
 
     def _read_cost(self, tensordict: TensorDictBase) -> torch.Tensor:
@@ -263,8 +223,8 @@ def episode_cost_estimate(
         >>> episode_cost_estimate(td)
         (tensor(1.), tensor(2.))
     """
-    cost_path = ("next", *((cost_key,) if isinstance(cost_key, str) else cost_key))
-    done_path = ("next", *((done_key,) if isinstance(done_key, str) else done_key))
+    cost_path = unravel_key(("next", cost_key))
+    done_path = unravel_key(("next", done_key))
     cost = tensordict.get(cost_path, None)
     if cost is None:
         raise KeyError(f"episode_cost_estimate needs the cost at {cost_path!r}; it is missing.")

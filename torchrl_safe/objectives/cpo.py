@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import ValueEstimators, distance_loss
 from torchrl.objectives.value import GAE
@@ -230,7 +230,7 @@ class CPOLoss(CostCriticMixin, LossModule):
             for net in (self.actor_network, self.critic_network, self.cost_critic_network):
                 for key in net.in_keys:
                     keys.add(key)
-                    keys.add(("next", *((key,) if isinstance(key, str) else key)))
+                    keys.add(unravel_key(("next", key)))
             keys.add(self.tensor_keys.action)
             for key in (
                 self.tensor_keys.reward,
@@ -238,7 +238,7 @@ class CPOLoss(CostCriticMixin, LossModule):
                 self.tensor_keys.done,
                 self.tensor_keys.terminated,
             ):
-                keys.add(("next", *((key,) if isinstance(key, str) else key)))
+                keys.add(unravel_key(("next", key)))
             self._in_keys = sorted(keys, key=str)
         return self._in_keys
 
@@ -259,18 +259,22 @@ class CPOLoss(CostCriticMixin, LossModule):
 
     # -- value estimation -------------------------------------------------------------------
 
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
+    def _point_reward_gae(self, gae: GAE) -> None:
+        """Points the reward GAE at this loss's reward keys."""
         keys = self.tensor_keys
+        gae.set_keys(
+            advantage=keys.advantage,
+            value_target=keys.value_target,
+            value=keys.value,
+            reward=keys.reward,
+            done=keys.done,
+            terminated=keys.terminated,
+        )
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
-            self._value_estimator.set_keys(
-                advantage=keys.advantage,
-                value_target=keys.value_target,
-                value=keys.value,
-                reward=keys.reward,
-                done=keys.done,
-                terminated=keys.terminated,
-            )
-        set_cost_gae_keys(getattr(self, "_cost_value_estimator", None), keys)
+            self._point_reward_gae(self._value_estimator)
+        set_cost_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys)
         self._in_keys = None
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
@@ -295,19 +299,11 @@ class CPOLoss(CostCriticMixin, LossModule):
         hp.pop("value_network", None)
         # the targets are regression labels: no gradient should flow through them
         hp["differentiable"] = False
-        keys = self.tensor_keys
         reward_gae = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic_network, **hp)
-        reward_gae.set_keys(
-            advantage=keys.advantage,
-            value_target=keys.value_target,
-            value=keys.value,
-            reward=keys.reward,
-            done=keys.done,
-            terminated=keys.terminated,
-        )
+        self._point_reward_gae(reward_gae)
         self._value_estimator = reward_gae
         self._cost_value_estimator = make_cost_gae(
-            self.cost_critic_network, keys, gamma=cost_gamma, lmbda=cost_lmbda, **hp
+            self.cost_critic_network, self.tensor_keys, gamma=cost_gamma, lmbda=cost_lmbda, **hp
         )
         self.value_type = value_type
         return self
@@ -323,7 +319,7 @@ class CPOLoss(CostCriticMixin, LossModule):
         """
         keys = self.tensor_keys
         cost = self._read_cost(tensordict)
-        reward_path = ("next", *((keys.reward,) if isinstance(keys.reward, str) else keys.reward))
+        reward_path = unravel_key(("next", keys.reward))
         if reward_path not in tensordict.keys(True):
             raise KeyError(
                 f"CPOLoss needs the reward at {reward_path!r} in its input tensordict; it is "

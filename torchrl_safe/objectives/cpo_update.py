@@ -14,7 +14,7 @@ from typing import NamedTuple
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_safe.objectives._common import check_int, check_positive, finite_scalar
+from torchrl_safe._utils import check_finite, check_int, check_positive
 from torchrl_safe.objectives.cpo import CPOLoss
 from torchrl_safe.objectives.trpo_utils import (
     backtracking_line_search,
@@ -277,11 +277,11 @@ class CPOUpdate:
         if not isinstance(loss, CPOLoss):
             raise TypeError(f"loss must be a CPOLoss, got {type(loss).__name__}.")
         self.loss = loss
-        self.max_kl = check_positive(max_kl, "max_kl")
-        self.damping = check_positive(damping, "damping", allow_zero=True)
-        self.cg_iters = check_int(cg_iters, "cg_iters")
-        self.cg_residual_tol = check_positive(cg_residual_tol, "cg_residual_tol", allow_zero=True)
-        self.max_backtracks = check_int(max_backtracks, "max_backtracks")
+        self.max_kl = check_positive("max_kl", max_kl)
+        self.damping = check_positive("damping", damping, allow_zero=True)
+        self.cg_iters = check_int("cg_iters", cg_iters, minimum=1)
+        self.cg_residual_tol = check_positive("cg_residual_tol", cg_residual_tol, allow_zero=True)
+        self.max_backtracks = check_int("max_backtracks", max_backtracks, minimum=1)
         if (
             isinstance(backtrack_coeff, bool)
             or not isinstance(backtrack_coeff, (int, float))
@@ -337,14 +337,12 @@ class CPOUpdate:
         est_cost, est_length = None, None
         if episode_cost is None or episode_length is None:
             est_cost, est_length = loss.measure_episode_cost(tensordict)
-        episode_cost = finite_scalar(
-            est_cost if episode_cost is None else episode_cost, "episode_cost"
+        episode_cost = check_finite(
+            "episode_cost", est_cost if episode_cost is None else episode_cost
         )
-        episode_length = finite_scalar(
-            est_length if episode_length is None else episode_length, "episode_length"
+        episode_length = check_positive(
+            "episode_length", est_length if episode_length is None else episode_length
         )
-        if episode_length <= 0:
-            raise ValueError(f"episode_length must be > 0, got {episode_length}.")
         return self._policy_step(loss.valid_rows(tensordict), episode_cost, episode_length)
 
     step = __call__

@@ -11,11 +11,10 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.utils import ValueEstimators
 
+from torchrl_safe._utils import check_finite, check_positive
 from torchrl_safe.objectives._common import (
     CostCriticMixin,
     check_cost_limit,
-    check_positive,
-    finite_scalar,
     make_cost_gae,
     pop_cost_hyperparams,
     set_cost_gae_keys,
@@ -59,12 +58,12 @@ class LagrangeMultiplier(torch.nn.Module):
     def __init__(self, initial_value: float = 0.0, lr: float = 0.05, max_value=None):
         super().__init__()
         self._init_value(initial_value, max_value)
-        self.lr = check_positive(lr, "lr")
+        self.lr = check_positive("lr", lr)
 
     def _init_value(self, initial_value, max_value) -> None:
-        initial_value = check_positive(initial_value, "initial_value", allow_zero=True)
+        initial_value = check_positive("initial_value", initial_value, allow_zero=True)
         if max_value is not None:
-            max_value = check_positive(max_value, "max_value")
+            max_value = check_positive("max_value", max_value)
             if initial_value > max_value:
                 raise ValueError(
                     f"initial_value ({initial_value}) must be <= max_value ({max_value})."
@@ -86,7 +85,7 @@ class LagrangeMultiplier(torch.nn.Module):
         Returns:
             torch.Tensor: the new multiplier.
         """
-        violation = finite_scalar(violation, "violation")
+        violation = check_finite("violation", violation)
         self.value.copy_(self._project(self.value + self.lr * violation))
         return self.value.clone()
 
@@ -146,9 +145,9 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
         # the gains replace the ascent rate: skip LagrangeMultiplier's __init__ and its lr
         torch.nn.Module.__init__(self)
         self._init_value(initial_value, max_value)
-        self.kp = check_positive(kp, "kp", allow_zero=True)
-        self.ki = check_positive(ki, "ki", allow_zero=True)
-        self.kd = check_positive(kd, "kd", allow_zero=True)
+        self.kp = check_positive("kp", kp, allow_zero=True)
+        self.ki = check_positive("ki", ki, allow_zero=True)
+        self.kd = check_positive("kd", kd, allow_zero=True)
         for name, alpha in (("ema_alpha_p", ema_alpha_p), ("ema_alpha_d", ema_alpha_d)):
             if isinstance(alpha, bool) or not isinstance(alpha, (int, float)):
                 raise ValueError(f"{name} must be a number in [0, 1), got {alpha!r}.")
@@ -168,7 +167,7 @@ class PIDLagrangeMultiplier(LagrangeMultiplier):
         Returns:
             torch.Tensor: the new multiplier.
         """
-        violation = finite_scalar(violation, "violation")
+        violation = check_finite("violation", violation)
         delta = torch.tensor(violation, dtype=self.value.dtype, device=self.value.device)
         first = bool(self.steps == 0)
         self.integral.copy_((self.integral + self.ki * delta).clamp_min(0.0))
@@ -354,7 +353,7 @@ class PPOLagrangianLoss(CostCriticMixin, ClipPPOLoss):
         self.normalize_cost_advantage = bool(normalize_cost_advantage)
         if cost_critic_coeff is None:
             cost_critic_coeff = 1.0 if self.critic_coeff is None else float(self.critic_coeff)
-        self.cost_critic_coeff = check_positive(cost_critic_coeff, "cost_critic_coeff")
+        self.cost_critic_coeff = check_positive("cost_critic_coeff", cost_critic_coeff)
         if cost_key is not None:
             self.set_keys(cost=cost_key)
         self._in_keys = None
@@ -377,7 +376,7 @@ class PPOLagrangianLoss(CostCriticMixin, ClipPPOLoss):
         """
         if isinstance(episode_cost, TensorDictBase):
             episode_cost, _ = self.measure_episode_cost(episode_cost)
-        episode_cost = finite_scalar(episode_cost, "episode_cost")
+        episode_cost = check_finite("episode_cost", episode_cost)
         return self.multiplier.update(episode_cost - self.cost_limit)
 
     # -- keys and value estimators ----------------------------------------------------------

@@ -12,12 +12,12 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
+from torchrl_safe._utils import check_int
 from torchrl_safe.planners.imagination import imagine, rank_safe_first
 from torchrl_safe.planners.random_shooting import (
     PLAN_ENTRIES,
     expand_candidates,
     plan_out_keys,
-    positive_int,
     take_candidate,
 )
 
@@ -104,8 +104,8 @@ class ChoicePlanner(MPCPlannerBase):
         if len(policies) < 2:
             raise ValueError(f"policies must hold at least two sub-policies, got {len(policies)}.")
         self.policies = torch.nn.ModuleList(policies)
-        self.planning_horizon = positive_int("planning_horizon", planning_horizon)
-        self.num_candidates = positive_int("num_candidates", num_candidates)
+        self.planning_horizon = check_int("planning_horizon", planning_horizon, minimum=1)
+        self.num_candidates = check_int("num_candidates", num_candidates, minimum=1)
         self.include_constant = bool(include_constant)
         if self.include_constant and self.num_candidates < len(policies):
             raise ValueError(

@@ -10,18 +10,13 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
+from torchrl_safe._utils import check_int
 from torchrl_safe.planners.imagination import Imagined, imagine, rank_safe_first
 
-__all__ = ["RandomShootingPlanner", "expand_candidates", "positive_int", "PLAN_ENTRIES"]
+__all__ = ["RandomShootingPlanner", "expand_candidates", "PLAN_ENTRIES"]
 
 #: the entries a planner writes under its ``plan_key`` (the package's data contract).
 PLAN_ENTRIES = ("actions", "return", "min_distance", "observations")
-
-
-def positive_int(name: str, value) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-        raise ValueError(f"{name} must be an int >= 1, got {value!r}.")
-    return value
 
 
 def expand_candidates(
@@ -159,9 +154,9 @@ class RandomShootingPlanner(MPCPlannerBase):
         plan_key: NestedKey = "plan",
     ):
         super().__init__(env, action_key=action_key)
-        self.planning_horizon = positive_int("planning_horizon", planning_horizon)
-        self.num_candidates = positive_int("num_candidates", num_candidates)
-        self.ensemble_members = positive_int("ensemble_members", ensemble_members)
+        self.planning_horizon = check_int("planning_horizon", planning_horizon, minimum=1)
+        self.num_candidates = check_int("num_candidates", num_candidates, minimum=1)
+        self.ensemble_members = check_int("ensemble_members", ensemble_members, minimum=1)
         if not proposal_noise >= 0:
             raise ValueError(f"proposal_noise must be >= 0, got {proposal_noise!r}.")
         self.proposal = proposal

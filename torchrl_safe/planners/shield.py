@@ -16,8 +16,9 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
+from torchrl_safe._utils import check_int
 from torchrl_safe.planners.imagination import imagine
-from torchrl_safe.planners.random_shooting import expand_candidates, positive_int
+from torchrl_safe.planners.random_shooting import expand_candidates
 
 __all__ = ["PredictedSafety", "OpenLoopPlanner", "FallbackPlanner"]
 
@@ -87,7 +88,7 @@ class PredictedSafety:
     ):
         self.env = env
         self.policy = policy
-        self.horizon = positive_int("horizon", horizon)
+        self.horizon = check_int("horizon", horizon, minimum=1)
         if not margin >= 0:
             raise ValueError(f"margin must be >= 0, got {margin!r}.")
         self.margin = float(margin)

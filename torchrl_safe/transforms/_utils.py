@@ -1,7 +1,7 @@
-"""Private helpers of the safety transforms: argument validators, missing-key errors, masks.
+"""Private helpers of the safety transforms: per-element layouts, NaN checks, reset masks.
 
-The validators take the ``owner`` (the class, its name or an instance) only to name it in the
-message, so a bad argument always reads ``"Owner: name must be ..., got ..."``.
+The argument validators and missing-key errors they share with the other layers live in
+:mod:`torchrl_safe._utils`.
 """
 
 from __future__ import annotations
@@ -11,114 +11,9 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey
 
-
-def owner_name(owner: object) -> str:
-    """The name an error message gives ``owner``: a string as is, else its class' name."""
-    if isinstance(owner, str):
-        return owner
-    return owner.__name__ if isinstance(owner, type) else type(owner).__name__
-
-
-# -- argument validators ---------------------------------------------------------------------
-def finite_number(name: str, value: float, owner: object) -> float:
-    """``value`` as a finite float, or a ``ValueError`` naming it."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError) as err:
-        raise ValueError(
-            f"{owner_name(owner)}: {name} must be a finite number, got {value!r}."
-        ) from err
-    if not math.isfinite(out):
-        raise ValueError(f"{owner_name(owner)}: {name} must be a finite number, got {value!r}.")
-    return out
-
-
-def positive_number(name: str, value: float, owner: object) -> float:
-    """``value`` as a finite float ``> 0``, or a ``ValueError`` naming it."""
-    try:
-        out = float(value)
-    except (TypeError, ValueError) as err:
-        raise ValueError(
-            f"{owner_name(owner)}: {name} must be a number > 0, got {value!r}."
-        ) from err
-    if not math.isfinite(out) or out <= 0:
-        raise ValueError(f"{owner_name(owner)}: {name} must be a finite number > 0, got {value!r}.")
-    return out
-
-
-def non_negative_number(name: str, value: float, owner: object) -> float:
-    """``value`` as a finite float ``>= 0``, or a ``ValueError`` naming it."""
-    out = finite_number(name, value, owner)
-    if out < 0:
-        raise ValueError(f"{owner_name(owner)}: {name} must be >= 0, got {value!r}.")
-    return out
-
-
-def integer(name: str, value: int, owner: object, *, minimum: int | None = None) -> int:
-    """``value`` as an ``int`` (``bool`` refused), at least ``minimum`` if given.
-
-    A wrong type raises a ``TypeError``, a value below ``minimum`` a ``ValueError``.
-    """
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise TypeError(f"{owner_name(owner)}: {name} must be an int, got {value!r}.")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{owner_name(owner)}: {name} must be an int >= {minimum}, got {value!r}.")
-    return value
-
-
-def boolean(name: str, value: bool, owner: object) -> bool:
-    """``value`` if it is a ``bool``, else a ``TypeError`` naming it (``0``/``1`` refused)."""
-    if not isinstance(value, bool):
-        raise TypeError(f"{owner_name(owner)}: {name} must be a bool, got {value!r}.")
-    return value
-
-
-def nested_key(name: str, value: NestedKey, owner: object) -> NestedKey:
-    """``value`` as a flat :data:`NestedKey` (``unravel_key``), or a ``TypeError`` naming it.
-
-    Accepted: a non-empty string, or a non-empty tuple of them (tuples may nest). Checked here
-    because ``unravel_key`` itself reports ``None`` with a tensordict-internal message and
-    silently drops non-string tuple items.
-    """
-
-    def parts(key) -> list:
-        if isinstance(key, str):
-            return [key]
-        if isinstance(key, tuple):
-            return [p for item in key for p in parts(item)]
-        return [None]
-
-    flat = parts(value)
-    if not flat or any(not isinstance(p, str) or not p for p in flat):
-        raise TypeError(
-            f"{owner_name(owner)}: {name} must be a key of a tensordict (a non-empty string or "
-            f"a tuple of them, e.g. 'cost' or ('safety', 'cost')), got {value!r}."
-        )
-    return unravel_key(value)
-
-
-# -- reading entries ---------------------------------------------------------------------------
-def key_list(td: TensorDictBase) -> list[str]:
-    """The leaf keys of ``td`` as sorted strings, for error messages."""
-    return sorted(map(str, td.keys(include_nested=True, leaves_only=True)))
-
-
-def missing_key(owner: object, key: NestedKey, td: TensorDictBase) -> KeyError:
-    """The ``KeyError`` a transform raises when ``key`` is absent from ``td``."""
-    return KeyError(
-        f"{owner_name(owner)} reads the key {key!r}, which the tensordict lacks; "
-        f"its keys are {key_list(td)}."
-    )
-
-
-def read(td: TensorDictBase, key: NestedKey, owner: object) -> torch.Tensor:
-    """``td[key]``, or the :func:`missing_key` error naming the key and ``owner``."""
-    value = td.get(key, None)
-    if value is None:
-        raise missing_key(owner, key, td)
-    return value
+from torchrl_safe._utils import owner_name
 
 
 def per_element(

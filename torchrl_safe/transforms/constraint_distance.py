@@ -9,8 +9,9 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from torchrl_safe._utils import check_nested_key, key_list
 from torchrl_safe.constraints import Constraint
-from torchrl_safe.transforms._utils import check_not_nan, key_list, nested_key, per_element
+from torchrl_safe.transforms._utils import check_not_nan, per_element
 
 __all__ = ["ConstraintDistance"]
 
@@ -111,8 +112,10 @@ class ConstraintDistance(Transform):
                 f"{name}: the constraint's in_keys must be a non-empty list of keys, got "
                 f"{in_keys!r} from {constraint!r}."
             )
-        in_keys = [nested_key("constraint.in_keys", key, name) for key in in_keys]
-        super().__init__(in_keys=in_keys, out_keys=[nested_key("out_key", out_key, name)])
+        in_keys = [check_nested_key("constraint.in_keys", key, owner=name) for key in in_keys]
+        super().__init__(
+            in_keys=in_keys, out_keys=[check_nested_key("out_key", out_key, owner=name)]
+        )
         self.constraint = constraint
         # a Constraint's distance is called directly: one call layer less on every step
         self._is_constraint = isinstance(constraint, Constraint)

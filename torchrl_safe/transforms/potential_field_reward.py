@@ -10,18 +10,15 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_safe.transforms._utils import (
-    boolean,
-    check_not_nan,
+from torchrl_safe._utils import (
+    check_bool,
+    check_choice,
+    check_nested_key,
+    check_positive,
     missing_key,
-    nested_key,
-    non_negative_number,
-    parent_reset_keys,
-    per_element,
-    positive_number,
-    read,
-    reset_mask,
+    read_key,
 )
+from torchrl_safe.transforms._utils import check_not_nan, parent_reset_keys, per_element, reset_mask
 
 __all__ = ["PotentialFieldReward"]
 
@@ -150,13 +147,11 @@ class PotentialFieldReward(Transform):
         reward_spec: bool = False,
     ):
         name = type(self).__name__
-        self.coef = positive_number("coef", coef, name)
-        self.power = positive_number("power", power, name)
-        self.eps = positive_number("eps", eps, name)
-        if mode not in MODES:
-            raise ValueError(f"{name}: mode must be one of {MODES}, got {mode!r}.")
-        self.mode = mode
-        self.weight = non_negative_number("weight", weight, name)
+        self.coef = check_positive("coef", coef, owner=name)
+        self.power = check_positive("power", power, owner=name)
+        self.eps = check_positive("eps", eps, owner=name)
+        self.mode = check_choice("mode", mode, MODES, owner=name)
+        self.weight = check_positive("weight", weight, owner=name, allow_zero=True)
         if mode == "replace" and self.weight != 1.0:
             raise ValueError(
                 f"{name}: weight={weight!r} has no effect with mode='replace'; use mode='add' "
@@ -168,14 +163,14 @@ class PotentialFieldReward(Transform):
                 f"{name}: coef * eps ** -power = {floor!r} overflows float32; choose a larger "
                 f"eps or a smaller power or coef."
             )
-        self.reward_spec = boolean("reward_spec", reward_spec, name)
+        self.reward_spec = check_bool("reward_spec", reward_spec, owner=name)
         keys = {
             "in_key": in_key,
             "reward_key": reward_key,
             "task_reward_key": task_reward_key,
             "safety_reward_key": safety_reward_key,
         }
-        keys = {arg: nested_key(arg, key, name) for arg, key in keys.items()}
+        keys = {arg: check_nested_key(arg, key, owner=name) for arg, key in keys.items()}
         super().__init__(
             in_keys=[keys["in_key"], keys["reward_key"]],
             out_keys=[keys["reward_key"], keys["task_reward_key"], keys["safety_reward_key"]],
@@ -197,7 +192,7 @@ class PotentialFieldReward(Transform):
 
     # -- computation -----------------------------------------------------------------------
     def _write(self, td: TensorDictBase, task_key: NestedKey) -> TensorDictBase:
-        distance = read(td, self._in_key, self)
+        distance = read_key(td, self._in_key, self)
         task = td.get(task_key, None)
         if task is None:
             raise missing_key(self, task_key, td)

@@ -10,16 +10,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
-from torchrl_safe.transforms._utils import (
-    boolean,
-    check_not_nan,
-    finite_number,
-    nested_key,
-    parent_reset_keys,
-    per_element,
-    read,
-    reset_mask,
-)
+from torchrl_safe._utils import check_bool, check_finite, check_nested_key, read_key
+from torchrl_safe.transforms._utils import check_not_nan, parent_reset_keys, per_element, reset_mask
 
 __all__ = ["ViolationCounter"]
 
@@ -195,18 +187,18 @@ class ViolationCounter(Transform):
     ) -> None:
         # the one construction path of both modes; source_arg names the key in errors
         name = type(self).__name__
-        self.threshold = finite_number("threshold", threshold, name)
-        self.terminate_on_violation = boolean(
-            "terminate_on_violation", terminate_on_violation, name
+        self.threshold = check_finite("threshold", threshold, owner=name)
+        self.terminate_on_violation = check_bool(
+            "terminate_on_violation", terminate_on_violation, owner=name
         )
         self.use_cost = use_cost
         out_keys = [
-            nested_key("violation_key", violation_key, name),
-            nested_key("episode_violations_key", episode_violations_key, name),
-            nested_key("total_violations_key", total_violations_key, name),
+            check_nested_key("violation_key", violation_key, owner=name),
+            check_nested_key("episode_violations_key", episode_violations_key, owner=name),
+            check_nested_key("total_violations_key", total_violations_key, owner=name),
         ]
         Transform.__init__(
-            self, in_keys=[nested_key(source_arg, source_key, name)], out_keys=out_keys
+            self, in_keys=[check_nested_key(source_arg, source_key, owner=name)], out_keys=out_keys
         )
         self._in_key = self.in_keys[0]
         self._violation_key, self._episode_key, self._total_key = self.out_keys
@@ -254,7 +246,7 @@ class ViolationCounter(Transform):
 
     # -- computation -----------------------------------------------------------------------
     def _violation(self, td: TensorDictBase) -> torch.Tensor:
-        value = per_element(read(td, self._in_key, self), td.batch_size, self._in_key, self)
+        value = per_element(read_key(td, self._in_key, self), td.batch_size, self._in_key, self)
         if self.use_cost:
             check_not_nan(value, repr(self._in_key), self, hint=_COST_HINT)
             return value > self.threshold
