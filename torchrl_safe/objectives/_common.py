@@ -82,19 +82,23 @@ def make_cost_gae(cost_critic, keys, *, gamma: float, lmbda: float, **gae_kwargs
     # the targets are regression labels: no gradient should flow through them
     gae_kwargs["differentiable"] = False
     gae = GAE(gamma=gamma, lmbda=lmbda, value_network=cost_critic, **gae_kwargs)
-    set_cost_gae_keys(gae, keys)
+    set_gae_keys(gae, keys, cost=True)
     return gae
 
 
-def set_cost_gae_keys(gae: GAE | None, keys) -> None:
-    """Points a cost GAE at a loss's cost keys (``keys``: the loss's ``tensor_keys``)."""
+def set_gae_keys(gae: GAE | None, keys, *, cost: bool) -> None:
+    """Points a GAE at a loss's reward keys, or its cost keys with ``cost`` set.
+
+    ``keys`` is the loss's ``tensor_keys``; the cost ones carry a ``cost_`` prefix.
+    """
     if gae is None:
         return
+    prefix = "cost_" if cost else ""
     gae.set_keys(
-        advantage=keys.cost_advantage,
-        value_target=keys.cost_value_target,
-        value=keys.cost_value,
-        reward=keys.cost,
+        advantage=getattr(keys, f"{prefix}advantage"),
+        value_target=getattr(keys, f"{prefix}value_target"),
+        value=getattr(keys, f"{prefix}value"),
+        reward=keys.cost if cost else keys.reward,
         done=keys.done,
         terminated=keys.terminated,
     )

@@ -21,7 +21,7 @@ from torchrl_safe.objectives._common import (
     check_cost_limit,
     make_cost_gae,
     pop_cost_hyperparams,
-    set_cost_gae_keys,
+    set_gae_keys,
     standardize,
 )
 
@@ -259,22 +259,9 @@ class CPOLoss(CostCriticMixin, LossModule):
 
     # -- value estimation -------------------------------------------------------------------
 
-    def _point_reward_gae(self, gae: GAE) -> None:
-        """Points the reward GAE at this loss's reward keys."""
-        keys = self.tensor_keys
-        gae.set_keys(
-            advantage=keys.advantage,
-            value_target=keys.value_target,
-            value=keys.value,
-            reward=keys.reward,
-            done=keys.done,
-            terminated=keys.terminated,
-        )
-
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if self._value_estimator is not None:
-            self._point_reward_gae(self._value_estimator)
-        set_cost_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys)
+        set_gae_keys(self._value_estimator, self.tensor_keys, cost=False)
+        set_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys, cost=True)
         self._in_keys = None
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
@@ -300,7 +287,7 @@ class CPOLoss(CostCriticMixin, LossModule):
         # the targets are regression labels: no gradient should flow through them
         hp["differentiable"] = False
         reward_gae = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic_network, **hp)
-        self._point_reward_gae(reward_gae)
+        set_gae_keys(reward_gae, self.tensor_keys, cost=False)
         self._value_estimator = reward_gae
         self._cost_value_estimator = make_cost_gae(
             self.cost_critic_network, self.tensor_keys, gamma=cost_gamma, lmbda=cost_lmbda, **hp

@@ -17,7 +17,7 @@ from torchrl_safe.objectives._common import (
     check_cost_limit,
     make_cost_gae,
     pop_cost_hyperparams,
-    set_cost_gae_keys,
+    set_gae_keys,
     standardize,
 )
 
@@ -401,7 +401,7 @@ class PPOLagrangianLoss(CostCriticMixin, ClipPPOLoss):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         super()._forward_value_estimator_keys(**kwargs)
-        set_cost_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys)
+        set_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys, cost=True)
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
         """Builds the reward estimator (as ClipPPOLoss does) and TorchRL's GAE on the cost.

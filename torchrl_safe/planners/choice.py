@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
@@ -13,12 +13,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_safe._utils import check_int
-from torchrl_safe.planners.imagination import imagine, rank_safe_first
+from torchrl_safe.planners.imagination import rank_safe_first
 from torchrl_safe.planners.random_shooting import (
     PLAN_ENTRIES,
     expand_candidates,
+    imagine_with_keys,
+    pack_plan,
     plan_out_keys,
-    take_candidate,
+    set_rollout_keys,
 )
 
 __all__ = ["ChoicePlanner"]
@@ -114,14 +116,15 @@ class ChoicePlanner(MPCPlannerBase):
             )
         self.deterministic_policies = bool(deterministic_policies)
         self.choice_key = choice_key
-        self.action_key = action_key
-        self.reward_key = reward_key
-        self.done_key = done_key
-        self.distance_key = distance_key
-        if safety_margin is not None and not safety_margin >= 0:
-            raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
-        self.safety_margin = safety_margin
-        self.plan_key = plan_key
+        set_rollout_keys(
+            self,
+            action_key=action_key,
+            reward_key=reward_key,
+            done_key=done_key,
+            distance_key=distance_key,
+            safety_margin=safety_margin,
+            plan_key=plan_key,
+        )
         plan_keys = plan_out_keys(plan_key, (*PLAN_ENTRIES, "choices"))
         self.out_keys = [*self.out_keys, choice_key, *plan_keys]
 
@@ -163,36 +166,21 @@ class ChoicePlanner(MPCPlannerBase):
                 )
                 return options.gather(-1 - action_dims, index).squeeze(-1 - action_dims)
 
-            imagined = imagine(
-                self.env,
-                start,
-                self.planning_horizon,
-                action_fn,
-                action_key=self.action_key,
-                reward_key=self.reward_key,
-                done_key=self.done_key,
-                distance_key=self.distance_key,
-            )
+            imagined = imagine_with_keys(self, start, action_fn)
             returns = imagined.returns()  # [*B, M]
             distance = imagined.min_distance()
             best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
             pick = best.reshape(*batch, 1, 1)
             best_choices = choices.gather(len(batch), pick.expand(*batch, 1, self.planning_horizon))
-            plan = TensorDict(
-                {
-                    "choices": best_choices.squeeze(len(batch)),
-                    "actions": take_candidate(imagined.actions, best, len(batch)),
-                    "return": returns.gather(-1, best.unsqueeze(-1)).squeeze(-1),
-                },
+            return pack_plan(
+                best,
+                returns,
+                distance,
+                imagined.actions,
+                imagined.observations,
                 batch,
+                extra={"choices": best_choices.squeeze(len(batch))},
             )
-            if distance is None:
-                plan.set("min_distance", torch.full_like(plan.get("return"), torch.inf))
-            else:
-                plan.set("min_distance", distance.gather(-1, best.unsqueeze(-1)).squeeze(-1))
-            if imagined.observations is not None:
-                plan.set("observations", take_candidate(imagined.observations, best, len(batch)))
-        return plan
 
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         """The first action of the best plan (``MPCPlannerBase``'s interface)."""

@@ -49,6 +49,72 @@ def take_candidate(values: torch.Tensor, index: torch.Tensor, dim: int) -> torch
     return values.gather(dim, index).squeeze(dim)
 
 
+def set_rollout_keys(
+    planner: MPCPlannerBase,
+    *,
+    action_key: NestedKey,
+    reward_key: NestedKey,
+    done_key: NestedKey,
+    distance_key: NestedKey | None,
+    safety_margin: float | None,
+    plan_key: NestedKey,
+) -> None:
+    """Stores the rollout keys and the checked ``safety_margin`` a shooting planner shares."""
+    planner.action_key = action_key
+    planner.reward_key = reward_key
+    planner.done_key = done_key
+    planner.distance_key = distance_key
+    if safety_margin is not None and not safety_margin >= 0:
+        raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
+    planner.safety_margin = safety_margin
+    planner.plan_key = plan_key
+
+
+def imagine_with_keys(planner: MPCPlannerBase, start: TensorDictBase, action_fn) -> Imagined:
+    """:func:`imagine` over ``planner.planning_horizon`` steps with the planner's keys."""
+    return imagine(
+        planner.env,
+        start,
+        planner.planning_horizon,
+        action_fn,
+        action_key=planner.action_key,
+        reward_key=planner.reward_key,
+        done_key=planner.done_key,
+        distance_key=planner.distance_key,
+    )
+
+
+def pack_plan(
+    best: torch.Tensor,
+    returns: torch.Tensor,
+    distance: torch.Tensor | None,
+    actions: torch.Tensor,
+    observations: torch.Tensor | None,
+    batch: torch.Size,
+    extra: dict | None = None,
+) -> TensorDict:
+    """The plan of candidate ``best`` (``[*B]``): ``extra`` entries, then :data:`PLAN_ENTRIES`.
+
+    Without distances the plan's ``"min_distance"`` is ``inf`` (nothing is near a constraint).
+    """
+    dim = len(batch)
+    plan = TensorDict(
+        {
+            **(extra or {}),
+            "actions": take_candidate(actions, best, dim),
+            "return": returns.gather(-1, best.unsqueeze(-1)).squeeze(-1),
+        },
+        batch,
+    )
+    if distance is None:
+        plan.set("min_distance", torch.full_like(plan.get("return"), torch.inf))
+    else:
+        plan.set("min_distance", distance.gather(-1, best.unsqueeze(-1)).squeeze(-1))
+    if observations is not None:
+        plan.set("observations", take_candidate(observations, best, dim))
+    return plan
+
+
 class RandomShootingPlanner(MPCPlannerBase):
     """Random-shooting model-predictive control: the best of N sampled action sequences.
 
@@ -165,14 +231,15 @@ class RandomShootingPlanner(MPCPlannerBase):
             raise ValueError(f"proposal_fraction must lie in (0, 1], got {proposal_fraction!r}.")
         self.proposal_fraction = float(proposal_fraction)
         self.pessimistic = bool(pessimistic)
-        self.action_key = action_key
-        self.reward_key = reward_key
-        self.done_key = done_key
-        self.distance_key = distance_key
-        if safety_margin is not None and not safety_margin >= 0:
-            raise ValueError(f"safety_margin must be None or >= 0, got {safety_margin!r}.")
-        self.safety_margin = safety_margin
-        self.plan_key = plan_key
+        set_rollout_keys(
+            self,
+            action_key=action_key,
+            reward_key=reward_key,
+            done_key=done_key,
+            distance_key=distance_key,
+            safety_margin=safety_margin,
+            plan_key=plan_key,
+        )
         self.out_keys = [*self.out_keys, *plan_out_keys(plan_key, PLAN_ENTRIES)]
 
     # -- candidate actions ------------------------------------------------------------------
@@ -213,16 +280,7 @@ class RandomShootingPlanner(MPCPlannerBase):
                 action[..., n - n_uniform :, :] = uniform[..., t, :].unsqueeze(len(batch))
                 return action.flatten(len(batch), len(batch) + 1)
 
-        return imagine(
-            self.env,
-            start,
-            self.planning_horizon,
-            action_fn,
-            action_key=self.action_key,
-            reward_key=self.reward_key,
-            done_key=self.done_key,
-            distance_key=self.distance_key,
-        )
+        return imagine_with_keys(self, start, action_fn)
 
     def _score(self, imagined: Imagined, batch: torch.Size):
         """Per-candidate return, minimum distance and actions, members folded."""
@@ -250,20 +308,7 @@ class RandomShootingPlanner(MPCPlannerBase):
             imagined = self._imagine(tensordict)
             returns, distance, actions, observations = self._score(imagined, batch)
             best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
-            plan = TensorDict(
-                {
-                    "actions": take_candidate(actions, best, len(batch)),
-                    "return": returns.gather(-1, best.unsqueeze(-1)).squeeze(-1),
-                },
-                batch,
-            )
-            if distance is None:
-                plan.set("min_distance", torch.full_like(plan.get("return"), torch.inf))
-            else:
-                plan.set("min_distance", distance.gather(-1, best.unsqueeze(-1)).squeeze(-1))
-            if observations is not None:
-                plan.set("observations", take_candidate(observations, best, len(batch)))
-        return plan
+            return pack_plan(best, returns, distance, actions, observations, batch)
 
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         """The first action of the best plan (``MPCPlannerBase``'s interface)."""
