@@ -6,7 +6,19 @@ run-directory layouts. The scripts import it as TorchRL's sota-implementations i
 ``utils.py``, after putting the repository root on ``sys.path``.
 """
 
-from recipes.common.checkpoint import StepArtifacts
+from recipes.common.checkpoint import (
+    DamagedRunError,
+    StepArtifacts,
+    derive_seed,
+    ends_episodes,
+)
+from recipes.common.config_check import ConfigError, check_stored_config, validate_config
+from recipes.common.config_schemas import (
+    CURRICULUM_STEPS,
+    SCHEMAS,
+    STEP_KEYS,
+    check_recipe_config,
+)
 from recipes.common.evaluation import evaluate_policy
 from recipes.common.factories import (
     log_metrics,
@@ -19,6 +31,7 @@ from recipes.common.factories import (
     make_sac_optimizer,
     mlp_over,
 )
+from recipes.common.faults import FAULT_ENV, fault_point
 from recipes.common.model_env import (
     StepInputs,
     load_step1,
@@ -54,15 +67,26 @@ from recipes.common.rounds import (
 )
 
 __all__ = [
+    "CURRICULUM_STEPS",
+    "SCHEMAS",
+    "STEP_KEYS",
     "STEPS_TO_LIMIT_DEFINITION",
+    "ConfigError",
     "CostSum",
+    "FAULT_ENV",
+    "DamagedRunError",
     "OnPolicyCurve",
     "OnPolicyUpdate",
     "StepArtifacts",
     "StepInputs",
+    "check_recipe_config",
+    "check_stored_config",
     "dagger_settings",
     "dagger_totals",
+    "derive_seed",
+    "ends_episodes",
     "evaluate_policy",
+    "fault_point",
     "find_violation_counter",
     "finish_step",
     "load_onpolicy_checkpoint",
@@ -87,5 +111,6 @@ __all__ = [
     "save_onpolicy_checkpoint",
     "scalar_info",
     "steps_to_limit",
+    "validate_config",
     "write_json_atomic",
 ]

@@ -30,11 +30,18 @@ def make_model_env(
     ``mode="add"`` Step III's (task reward plus ``weight`` times the field).
     """
     task = cfg.env.task
+    # a NaN prediction flows on to a NaN return, so that the planners drop that candidate
+    # (they never choose a non-finite one) instead of the distance raising mid-plan
     env = TransformedEnv(
-        LearnedModelEnv(model, real_env, task=task), ConstraintDistance(make_constraint(task))
+        LearnedModelEnv(model, real_env, task=task),
+        ConstraintDistance(make_constraint(task), allow_nan=True),
     )
     field = PotentialFieldReward(
-        coef=cfg.planner.potential_coef, eps=cfg.planner.potential_eps, mode=mode, weight=weight
+        coef=cfg.planner.potential_coef,
+        eps=cfg.planner.potential_eps,
+        mode=mode,
+        weight=weight,
+        allow_nan=True,
     )
     return env.append_transform(field)
 

@@ -28,9 +28,15 @@ from torchrl._utils import timeit
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 
-from recipes.common.checkpoint import StepArtifacts
+from recipes.common.checkpoint import (
+    DamagedRunError,
+    StepArtifacts,
+    derive_seed,
+    ends_episodes,
+)
 from recipes.common.evaluation import evaluate_policy
 from recipes.common.factories import log_metrics
+from recipes.common.faults import fault_point
 from recipes.common.onpolicy_curve import OnPolicyCurve
 from recipes.common.onpolicy_env import (
     find_violation_counter,
@@ -84,6 +90,7 @@ def save_onpolicy_checkpoint(
             "optimizers": {k: opt.state_dict() for k, opt in algo.optimizers.items()},
             "curve": curve.state_dict(),
             "violation_counter": find_violation_counter(env).state_dict(),
+            "torch_rng": torch.get_rng_state(),
         }
     )
     curve.write(art.dir.parent)
@@ -94,26 +101,27 @@ def load_onpolicy_checkpoint(
 ) -> bool:
     """Restores what :func:`save_onpolicy_checkpoint` saved, if ``art`` has a checkpoint.
 
+    Torch's random state is restored by the caller, with
+    ``torch.set_rng_state(art.load_checkpoint()["torch_rng"])``, once everything that draws
+    at start-up is built; :func:`run_onpolicy` does.
+
     Returns:
         bool: whether there was one.
     """
     checkpoint = art.load_checkpoint()
     if checkpoint is None:
         return False
+    if "torch_rng" not in checkpoint:
+        raise DamagedRunError(
+            f"{art.path('checkpoint.pt')}: has no random state (written by another version); "
+            f"delete {art.dir} to run {art.step!r} again."
+        )
     algo.loss.load_state_dict(checkpoint["loss"])
     for name, optimizer in algo.optimizers.items():
         optimizer.load_state_dict(checkpoint["optimizers"][name])
     curve.load_state_dict(checkpoint["curve"])
     find_violation_counter(env).load_state_dict(checkpoint["violation_counter"])
     return True
-
-
-def _check(cfg: DictConfig) -> None:
-    if cfg.collector.frames_per_batch % cfg.env.num_envs:
-        raise ValueError(
-            f"collector.frames_per_batch ({cfg.collector.frames_per_batch}) must be a multiple "
-            f"of env.num_envs ({cfg.env.num_envs}): each env contributes one row of T steps."
-        )
 
 
 def run_onpolicy(
@@ -138,7 +146,6 @@ def run_onpolicy(
     art = StepArtifacts(cfg.run_dir, step)
     if art.is_done():
         return art.skip()
-    _check(cfg)
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     task = get_task(cfg.env.task)
@@ -156,10 +163,12 @@ def run_onpolicy(
     curve = OnPolicyCurve(cfg.constraint.cost_limit, cfg.constraint.stay_batches)
     logger = make_step_logger(cfg, step)
 
-    if load_onpolicy_checkpoint(art, curve, train_env, algo):
+    resumed = load_onpolicy_checkpoint(art, curve, train_env, algo)
+    if resumed:
         print(f"[{step}] resuming at {curve.frames} frames ({curve.batches} batches)")
-        train_env.set_seed(cfg.seed + curve.frames)  # fresh episodes, not a replay of old ones
-    eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 10_000 + curve.frames)
+        # the episodes an uninterrupted run starts after this checkpoint (see below)
+        train_env.set_seed(derive_seed(cfg.seed, step, curve.batches))
+    eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 10_000)
 
     total = cfg.collector.total_frames
     collector = Collector(
@@ -170,6 +179,9 @@ def run_onpolicy(
         auto_register_policy_transforms=False,
     )
 
+    if resumed:  # after the collector, whose start may draw random numbers
+        torch.set_rng_state(art.load_checkpoint()["torch_rng"])
+
     def close():
         collector.shutdown()
         for env in (train_env, eval_env):
@@ -178,9 +190,10 @@ def run_onpolicy(
 
     pbar = tqdm.tqdm(total=total, initial=curve.frames, desc=step)
     last = time.perf_counter()
-    for data in collector:
-        if curve.frames >= total:
-            break
+    # a run killed after its last batch was checkpointed has nothing left to collect: not
+    # even one batch is drawn (it would move the random state the next stage starts from)
+    for data in collector if curve.frames < total else ():
+        fault_point(f"{step}/collected")
         with timeit("train"):
             info = algo.update(data)
         collector.update_policy_weights_()
@@ -191,6 +204,8 @@ def run_onpolicy(
         metrics.update({f"{step}/{k}": v for k, v in info.items() if isinstance(v, float)})
         if curve.batches % cfg.eval.every_batches == 0 or curve.frames >= total:
             with timeit("eval"):
+                # seeded per evaluation, so that a resumed run evaluates on the same episodes
+                eval_env.set_seed(derive_seed(cfg.seed, step, "eval", curve.batches))
                 result = evaluate_policy(eval_env, actor, cfg.eval.episodes, task.max_episode_steps)
             evaluation = curve.record_eval(result)
             metrics["eval/return"] = evaluation["return"]
@@ -203,6 +218,13 @@ def run_onpolicy(
         last = now
         with timeit("checkpoint"):
             save_onpolicy_checkpoint(art, curve, train_env, algo)
+        # Where the batch ended every env's episode, the next ones start from derived seeds,
+        # which a run resumed from this checkpoint uses too: it then collects exactly what
+        # this one does. (Mid-episode simulator states are not checkpointed: a resumed run
+        # restarts the episodes that were running.)
+        if ends_episodes(data) and curve.frames < total:
+            train_env.set_seed(derive_seed(cfg.seed, step, curve.batches))
+            collector.reset()
         stop = cfg.debug.stop_after_frames
         if stop is not None and curve.frames >= stop and curve.frames < total:
             print(f"[{step}] stopping after {curve.frames} frames (debug.stop_after_frames)")

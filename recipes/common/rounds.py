@@ -8,6 +8,7 @@ A round is one batch of TorchRL's :class:`~torchrl.collectors.Collector` running
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import torch
@@ -19,8 +20,9 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
-from recipes.common.checkpoint import StepArtifacts
+from recipes.common.checkpoint import DamagedRunError, StepArtifacts, derive_seed
 from recipes.common.factories import log_metrics, make_logger
+from recipes.common.faults import fault_point
 from torchrl_safe.imitation import DAggerPolicy, aggregate_and_fit
 from torchrl_safe.transforms import ViolationCounter
 
@@ -80,6 +82,8 @@ def run_dagger_rounds(
     batch_size: int = 256,
     logger=None,
     atol: float = 0.1,
+    seed: int | None = None,
+    tracked: Sequence[tuple[object, str]] = (),
 ) -> list[dict]:
     """Runs DAgger rounds on ``env`` until ``rounds`` are done, checkpointing after each one.
 
@@ -95,6 +99,12 @@ def run_dagger_rounds(
     ``frames``, ``agreement``, ``learner_tried``, ``learner_executed``, ``learner_rejected``,
     ``violations``, ``loss``, the loss's own scalars, ``updates``, ``buffer_size``) go to
     ``logger`` as ``dagger/<name>`` and to ``dagger_history.json``.
+
+    With ``seed``, ``env`` is reseeded before every round (``derive_seed(seed, step,
+    round)``) and the checkpoint holds torch's random state too, so that a resumed step
+    collects and fits exactly what an uninterrupted one does. ``tracked`` names plain
+    counters the step reports, as ``(object, attribute)`` pairs (e.g. a planner's
+    ``planned_calls``): they are checkpointed with the rounds and restored on resume.
     """
     frames = steps_per_round * max(env.batch_size.numel(), 1)
     buffer = TensorDictReplayBuffer(
@@ -112,10 +122,19 @@ def run_dagger_rounds(
         buffer.extend(checkpoint["replay_buffer"])
         policy.generator.set_state(checkpoint["generator"])
         counter.load_state_dict(checkpoint["violation_counter"])
+        for (owner, name), value in zip(tracked, checkpoint.get("tracked", ()), strict=True):
+            setattr(owner, name, value)
+        if seed is not None and "torch_rng" not in checkpoint:
+            raise DamagedRunError(
+                f"{art.path('checkpoint.pt')}: has no random state (written by another "
+                f"version); delete {art.dir} to run step {art.step!r} again."
+            )
         print(f"[{art.step}] resuming after round {checkpoint['round']}")
     start = len(history)
     if start < rounds:
         policy.beta = float(beta) ** start
+        if seed is not None:  # the round's episodes, whether this run resumed or not
+            env.set_seed(derive_seed(seed, art.step, start))
         # no buffers: the collector would run the policy (the planner) once to find its
         # outputs; the policy is trusted as it is (it runs under no_grad on the env's device)
         collector = Collector(
@@ -128,11 +147,14 @@ def run_dagger_rounds(
             trust_policy=True,
             auto_register_policy_transforms=False,
         )
+        if checkpoint is not None and seed is not None:
+            torch.set_rng_state(checkpoint["torch_rng"])  # after the collector's start
         batches = iter(collector)
         try:
             for index in range(start, rounds):
                 with timeit("dagger_round"):
                     data = next(batches)
+                    fault_point(f"{art.step}/round_collected")
                     report = {"round": index, "beta": policy.beta, "steps": steps_per_round}
                     report.update(policy.round_report(data, atol=atol))
                     report["violations"] = round_violations(data)
@@ -164,14 +186,18 @@ def run_dagger_rounds(
                         "replay_buffer": buffer[:],
                         "generator": policy.generator.get_state(),
                         "violation_counter": counter.state_dict(),
+                        "torch_rng": torch.get_rng_state(),
+                        "tracked": [getattr(owner, name) for owner, name in tracked],
                     }
                 )
                 if index + 1 < rounds:
                     policy.beta = float(beta) ** (index + 1)
+                    if seed is not None:
+                        env.set_seed(derive_seed(seed, art.step, index + 1))
                     collector.reset()  # the next round starts new episodes
         finally:
             collector.shutdown(close_env=False)
-    art.path("dagger_history.json").write_text(json.dumps(history, indent=1, default=float))
+    art.write_json("dagger_history.json", history)
     return history
 
 

@@ -41,6 +41,7 @@ from recipes.common.compare import (
     plot_return_and_violations,
     plot_stage_steps,
 )
+from recipes.common.config_schemas import check_recipe_config
 
 ROOT = Path(__file__).resolve().parents[2]  # the scripts' paths are relative to the repo
 CURRICULUM_STEPS = ("step1_free", "step2_safeguard", "step3_mixture")
@@ -80,6 +81,7 @@ def ensure_run(cfg: DictConfig, spec: DictConfig, run_dir: Path, seed: int, fini
         f'run_dir="{run_dir}"',
         f"seed={seed}",
         f"env.task={cfg.env.task}",
+        f"resume={cfg.resume}",  # a changed config refuses there, unless forced here
         *spec.overrides,
     ]
     print(f"[compare] running {spec.label} (seed {seed}): {' '.join(cmd)}", flush=True)
@@ -126,6 +128,7 @@ def print_table(rows: list[dict], task: str, out_dir: Path, seconds: float) -> N
 
 
 def run(cfg: DictConfig) -> dict:
+    check_recipe_config(cfg, recipe="compare")  # before any run or plot
     start = time.perf_counter()
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

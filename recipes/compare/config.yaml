@@ -6,6 +6,7 @@ seeds: [0]
 out_dir: outputs/compare/${env.task}  # the two PNGs and comparison.json
 aggregate: mean  # mean (over seeds, min-max range shaded) | per_seed
 run_missing: true  # false: a missing run is an error instead
+resume: auto  # passed on to the recipes run here: force lets them go on with changed values
 
 env:
   task: reacher  # reacher | racecar | ant

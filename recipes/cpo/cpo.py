@@ -37,6 +37,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from recipes.common import OnPolicyUpdate, run_onpolicy, scalar_info
+from recipes.common.config_schemas import check_recipe_config
 from torchrl_safe.objectives import CPOLoss, CPOUpdate
 
 STEP = "cpo"
@@ -120,6 +121,7 @@ def build(cfg: DictConfig, actor, critic, cost_critic) -> OnPolicyUpdate:
 
 
 def run(cfg: DictConfig) -> dict:
+    check_recipe_config(cfg, recipe="cpo", steps=[STEP], store=STEP)  # before any work
     return run_onpolicy(cfg, STEP, build)
 
 

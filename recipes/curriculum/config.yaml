@@ -2,6 +2,7 @@
 # defaults are the real job on Reacher (`make run`), tests shrink them with overrides.
 seed: 0
 run_dir: outputs/curriculum/${env.task}_seed${seed}  # artifacts and checkpoints; reruns resume
+resume: auto  # auto: a rerun in run_dir with other values refuses; force: go on with them
 
 env:
   task: reacher  # reacher | racecar | ant

@@ -19,7 +19,6 @@ from pathlib import Path
 # the repository root, so that the shared recipe glue imports as recipes.common
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import json
 import time
 
 import hydra
@@ -31,7 +30,8 @@ from step2_safeguard import run as run_step2
 from step3_mixture import run as run_step3
 from torchrl.envs.utils import RandomPolicy
 
-from recipes.common import StepArtifacts, evaluate_policy
+from recipes.common import StepArtifacts, evaluate_policy, write_json_atomic
+from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from torchrl_safe.diagnostics import plot_choice_paths, plot_curves
 from torchrl_safe.envs import get_task, make_constraint, make_env
 
@@ -49,12 +49,8 @@ def cumulative(history):
 def make_plots(cfg, s1, s2, s3) -> Path:
     out = Path(cfg.run_dir) / "plots"
     out.mkdir(parents=True, exist_ok=True)
-    h2 = json.loads(
-        StepArtifacts(cfg.run_dir, "step2_safeguard").path("dagger_history.json").read_text()
-    )
-    h3 = json.loads(
-        StepArtifacts(cfg.run_dir, "step3_mixture").path("dagger_history.json").read_text()
-    )
+    h2 = StepArtifacts(cfg.run_dir, "step2_safeguard").read_json("dagger_history.json")
+    h3 = StepArtifacts(cfg.run_dir, "step3_mixture").read_json("dagger_history.json")
     n1 = s1["real_steps"]
     curve = s1.get("return_curve") or [(n1, s1["pi_free_return_free_twin"])]
     x2, v2 = cumulative(h2)
@@ -148,6 +144,8 @@ def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float, random: float) -
 
 
 def run(cfg: DictConfig) -> dict:
+    # every step's config at once, before Step I: a bad or changed Step III key refuses now
+    check_recipe_config(cfg, recipe="curriculum", steps=CURRICULUM_STEPS)
     start = time.perf_counter()
     s1 = run_step1(cfg)
     if "interrupted_at" in s1:
@@ -168,7 +166,7 @@ def run(cfg: DictConfig) -> dict:
         "violations_steps_2_3": s2["violations"] + s3["violations"],
         "real_steps_steps_2_3": s2["real_steps"] + s3["real_steps"],
     }
-    (Path(cfg.run_dir) / "summary.json").write_text(json.dumps(result, indent=1, default=float))
+    write_json_atomic(Path(cfg.run_dir) / "summary.json", result)
     return result
 
 

@@ -3,7 +3,7 @@
 SAC (TorchRL's SACLoss) learns pi_free on the task's constraint-free twin; every transition
 goes to a replay buffer; then a DynamicsModel is fitted on all of them with a held-out
 validation split and early stopping (thesis Algorithm 3, lines 1-3). Artifacts in
-``<run_dir>/step1_free/``: pi_free.pt, dynamics.pt, data/ (the transitions),
+``<run_dir>/step1_free/``: pi_free.pt, dynamics.pt, data_<n>/ (the transitions),
 dynamics_history.json and dynamics_loss.png, done.json (the summary). A rerun skips a finished
 step and otherwise resumes from its last checkpoint (one per collector batch) without losing
 collected transitions.
@@ -19,7 +19,6 @@ from pathlib import Path
 # the repository root, so that the shared recipe glue imports as recipes.common
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-import json
 
 import hydra
 import torch
@@ -30,7 +29,10 @@ from torchrl.collectors import Collector
 
 from recipes.common import (
     StepArtifacts,
+    derive_seed,
+    ends_episodes,
     evaluate_policy,
+    fault_point,
     finish_step,
     log_metrics,
     make_dynamics_model,
@@ -40,6 +42,7 @@ from recipes.common import (
     make_sac_optimizer,
     make_step_logger,
 )
+from recipes.common.config_schemas import check_recipe_config
 from torchrl_safe.diagnostics import plot_dynamics_history
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.models import DynamicsTrainer, train_val_gap
@@ -48,6 +51,8 @@ STEP = "step1_free"
 
 
 def run(cfg: DictConfig) -> dict:
+    # the whole config, and the values this run_dir's Step I was made with, before any work
+    check_recipe_config(cfg, recipe="curriculum", steps=[STEP], store=STEP)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()
@@ -67,15 +72,17 @@ def run(cfg: DictConfig) -> dict:
     logger = make_step_logger(cfg, STEP)
 
     collected, batches, curve = 0, 0, []  # curve: (real steps, mean episode return)
-    checkpoint = art.load_checkpoint()
-    if checkpoint is not None:  # resume: weights, optimiser, counters and every transition
+    # resume: weights, optimiser, counters, the random state and every transition, checked
+    # against what the checkpoint recorded (a damaged or orphaned buffer is refused)
+    checkpoint = art.load_checkpoint(buffer=replay_buffer)
+    if checkpoint is not None:
         loss.load_state_dict(checkpoint["loss"])
         optimizer.load_state_dict(checkpoint["optimizer"])
-        replay_buffer.loads(art.path("data"))
         collected, batches = checkpoint["collected"], checkpoint["batches"]
         curve = checkpoint["curve"]
         print(f"[{STEP}] resuming at {collected} frames ({len(replay_buffer)} transitions)")
-        train_env.set_seed(cfg.seed + collected)  # fresh episodes, not a replay of old ones
+        # the episodes an uninterrupted run starts after this checkpoint (see below)
+        train_env.set_seed(derive_seed(cfg.seed, STEP, batches))
 
     total = cfg.collector.total_frames
     collector = Collector(
@@ -86,16 +93,21 @@ def run(cfg: DictConfig) -> dict:
         init_random_frames=max(cfg.collector.init_random_frames - collected, 0),
         auto_register_policy_transforms=False,
     )
+    if checkpoint is not None:  # after the collector, whose start may draw random numbers
+        torch.set_rng_state(checkpoint["torch_rng"])
     updates_per_batch = int(cfg.collector.frames_per_batch * cfg.optim.utd_ratio)
     pbar = tqdm.tqdm(total=total, initial=collected, desc=STEP)
-    for data in collector:
-        if collected >= total:
-            break
+    # a run killed after its last batch was checkpointed has nothing left to collect: not
+    # even one batch is drawn (it would move the random state the next stage starts from)
+    for data in collector if collected < total else ():
         with timeit("collect/extend"):
-            data = data.reshape(-1)
+            boundary = ends_episodes(data)
+            # the collector's trajectory ids restart with a resumed collector: not stored
+            data = data.reshape(-1).exclude("collector")
             replay_buffer.extend(data)
         collected += data.numel()
         batches += 1
+        fault_point(f"{STEP}/collected")
         pbar.update(data.numel())
         metrics = {}
         if collected >= cfg.collector.init_random_frames:
@@ -125,7 +137,6 @@ def run(cfg: DictConfig) -> dict:
         log_metrics(logger, metrics, collected)
         if batches % cfg.eval.checkpoint_every == 0 or collected >= total:
             with timeit("checkpoint"):
-                replay_buffer.dumps(art.path("data"))
                 art.save_checkpoint(
                     {
                         "loss": loss.state_dict(),
@@ -133,8 +144,17 @@ def run(cfg: DictConfig) -> dict:
                         "collected": collected,
                         "batches": batches,
                         "curve": curve,
-                    }
+                        "torch_rng": torch.get_rng_state(),
+                    },
+                    buffer=replay_buffer,
                 )
+                # Where the batch ended every episode, the next ones start from derived seeds,
+                # which a run resumed from this checkpoint uses too: it then collects exactly
+                # what this one does. (A simulator's mid-episode state is not checkpointed: a
+                # resumed run restarts the episodes that were running.)
+                if boundary and collected < total:
+                    train_env.set_seed(derive_seed(cfg.seed, STEP, batches))
+                    collector.reset()
         stop = cfg.debug.stop_after_frames
         if stop is not None and collected >= stop and collected < total:
             print(f"[{STEP}] stopping after {collected} frames (debug.stop_after_frames)")
@@ -162,10 +182,11 @@ def run(cfg: DictConfig) -> dict:
             seed=cfg.seed,
             logger=logger,
         )
+        fault_point(f"{STEP}/dynamics")
         history = trainer.fit(replay_buffer)
     art.save("dynamics.pt", model.state_dict())
     art.save("pi_free.pt", actor.state_dict())
-    art.path("dynamics_history.json").write_text(json.dumps(history, indent=1))
+    art.write_json("dynamics_history.json", history)
     plot_dynamics_history(history, art.path("dynamics_loss.png"))
 
     with timeit("eval"):

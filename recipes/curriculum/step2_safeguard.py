@@ -35,6 +35,7 @@ from recipes.common import (
     make_step_logger,
     run_dagger_rounds,
 )
+from recipes.common.config_schemas import check_recipe_config
 from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import BCLoss, DAggerPolicy
 from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
@@ -60,6 +61,9 @@ def make_expert(cfg, model_env, proposal):
 
 
 def run(cfg: DictConfig) -> dict:
+    # the whole config, and the stored values of this step and of Step I (whose artifacts it
+    # loads), before any work
+    check_recipe_config(cfg, recipe="curriculum", steps=["step1_free", STEP], store=STEP)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()
@@ -82,6 +86,8 @@ def run(cfg: DictConfig) -> dict:
         BCLoss(pi_safe),
         counter=real_env.transform[-1],
         logger=logger,
+        seed=cfg.seed,
+        tracked=[(expert, "planned_calls"), (expert, "open_loop_calls")],
         **dagger_settings(cfg.safeguard),
     )
     art.save("pi_safe.pt", pi_safe.state_dict())

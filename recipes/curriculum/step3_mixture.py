@@ -38,6 +38,7 @@ from recipes.common import (
     mlp_over,
     run_dagger_rounds,
 )
+from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from recipes.common.evaluation import episode_violations
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
 from torchrl_safe.envs import make_env
@@ -63,6 +64,9 @@ def make_choice_module(cfg, env, keys):
 
 
 def run(cfg: DictConfig) -> dict:
+    # the whole config, and the stored values of this step and of Steps I-II (whose artifacts
+    # it loads), before any work
+    check_recipe_config(cfg, recipe="curriculum", steps=CURRICULUM_STEPS, store=STEP)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()
@@ -109,6 +113,8 @@ def run(cfg: DictConfig) -> dict:
         ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
         counter=real_env.transform[-1],
         logger=logger,
+        seed=cfg.seed,
+        tracked=[(fallback, "fallback_calls")],
         **dagger_settings(cfg.mixture),
     )
     art.save("choice.pt", choice.state_dict())

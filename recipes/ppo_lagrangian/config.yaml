@@ -2,6 +2,7 @@
 # The defaults are the real job on Reacher; the tests shrink them with overrides.
 seed: 0
 run_dir: outputs/ppo_lagrangian/${env.task}_seed${seed}  # curve.json, summary.json; reruns resume
+resume: auto  # auto: a rerun in run_dir with other values refuses; force: go on with them
 num_threads: 1  # torch intra-op threads: the networks are small, the CPU is shared
 
 env:

@@ -38,6 +38,7 @@ from omegaconf import DictConfig
 from tensordict import TensorDictBase
 
 from recipes.common import OnPolicyUpdate, run_onpolicy
+from recipes.common.config_schemas import check_recipe_config
 from torchrl_safe.objectives import LagrangeMultiplier, PIDLagrangeMultiplier, PPOLagrangianLoss
 
 STEP = "ppo_lagrangian"
@@ -127,6 +128,7 @@ def build(cfg: DictConfig, actor, critic, cost_critic) -> OnPolicyUpdate:
 
 
 def run(cfg: DictConfig) -> dict:
+    check_recipe_config(cfg, recipe="ppo_lagrangian", steps=[STEP], store=STEP)  # before any work
     return run_onpolicy(cfg, STEP, build)
 
 

@@ -103,7 +103,8 @@ def ant_reward(td: TensorDictBase) -> torch.Tensor:
         r = \\frac{x_{t+1} - x_t}{\\Delta t} + 1[\\text{not terminated}]
             - 0.5 \\lVert a_t \\rVert_2^2
 
-    with :math:`x` the torso x (observation[0]) and :math:`\\Delta t` = :data:`ANT_DT`. The
+    with :math:`x` the torso x (observation[0]), :math:`\\Delta t` = :data:`ANT_DT` and
+    :math:`a_t` the action clipped to ``[-1, 1]``, as the env clips it before simulating. The
     contact cost is left out: it needs contact forces, which the observation does not hold.
 
     Examples:
@@ -122,7 +123,7 @@ def ant_reward(td: TensorDictBase) -> torch.Tensor:
     """
     obs = td.get("observation")
     next_obs = td.get(("next", "observation"))
-    action = td.get("action")
+    action = td.get("action").clamp(-1.0, 1.0)
     forward = (next_obs[..., X_INDEX] - obs[..., X_INDEX]) / ANT_DT
     healthy = HEALTHY_REWARD * (~ant_termination(td)).to(forward.dtype)
     return forward + healthy - CTRL_COST_WEIGHT * action.pow(2).sum(-1)

@@ -52,8 +52,10 @@ class SafeAntEnv(ConstrainedTaskMixin, AntEnv):
 
     Observation (``Dict``): ``observation`` = qpos (15: torso x, y, z, quaternion, 8 joint
     angles) and qvel (14), float32; no context keys. Action: Ant-v5's 8 joint torques in
-    [-1, 1]. Reward: Ant-v5's forward progress, healthy reward and control cost, computed
-    from the observations (no contact cost), see :func:`ant_reward`. Termination: Ant-v5's
+    [-1, 1]; an action outside is clipped to it, and the reward is that of the clipped action
+    (the package's convention, see :func:`~torchrl_safe.envs.base.check_action`). Reward:
+    Ant-v5's forward progress, healthy reward and control cost, computed from the
+    observations (no contact cost), see :func:`ant_reward`. Termination: Ant-v5's
     unhealthy torso height, see :func:`ant_termination`.
 
     Args:
@@ -155,7 +157,7 @@ class SafeAntEnv(ConstrainedTaskMixin, AntEnv):
         return obs, info
 
     def step(self, action):
-        action = check_action(action, self.action_space.shape)
+        action = check_action(action, self.action_space)  # clipped: reward of what ran
         # the reward and termination are those of the float32 observations, so that
         # ant_reward / ant_termination reproduce them from a transition tensordict
         obs_before = self._get_obs()["observation"]

@@ -1,4 +1,9 @@
-"""What every task provides: a constraint, costs in ``info``, and torch reward/termination."""
+"""What every task provides: a constraint, costs in ``info``, and torch reward/termination.
+
+Out-of-range actions, in every task: the env clips the action to its action space's bounds
+before simulating, and the reward and cost are those of the clipped action (what the
+simulator executed); the torch reward functions clip likewise (see :func:`check_action`).
+"""
 
 from __future__ import annotations
 
@@ -46,14 +51,33 @@ class TaskSpec:
     safe_demo: Callable[[Any, dict], np.ndarray]
 
 
-def check_action(action, shape: tuple[int, ...]) -> np.ndarray:
-    """Returns ``action`` as a float64 array, or raises naming the expected shape."""
+def check_action(action, space) -> np.ndarray:
+    """``action`` as a float64 array clipped to the box ``space``, or an error naming the shape.
+
+    The package's convention for out-of-range actions, the same in every task: the env clips
+    the action to its action space's bounds before simulating, and the reward (and cost) are
+    those of the clipped action, the one the simulator executed. The tasks' torch reward
+    functions clip the same way, so that a learned-model env scores an imagined
+    out-of-range action as the real env would. In-range actions pass unchanged.
+
+    Args:
+        action (array-like): the action given to ``step``.
+        space (gymnasium.spaces.Box): the env's action space.
+
+    A wrong shape or a NaN/inf entry raises a ``ValueError`` (they cannot be clipped).
+
+    Examples:
+        >>> from gymnasium import spaces
+        >>> check_action([0.5, 3.0], spaces.Box(-1.0, 1.0, (2,)))
+        array([0.5, 1. ])
+    """
+    shape = space.shape
     action = np.asarray(action, dtype=np.float64)
     if action.shape != shape:
         raise ValueError(f"action must have shape {shape}, got {action.shape}.")
     if not np.all(np.isfinite(action)):
         raise ValueError(f"action must be finite, got {action}.")
-    return action
+    return np.clip(action, space.low, space.high)
 
 
 class ConstrainedTaskMixin:

@@ -71,8 +71,10 @@ class SafeRacecarEnv(ConstrainedTaskMixin, gym.Env, EzPickle):
     yaw rate, steering angle), with velocities in the world frame (the steering hinges lag
     behind their command, so the angle is part of the state); the context ``goal`` (2,) and
     ``obstacles`` (``num_obstacles``, 2). Action: (throttle, steering) in ``[-1, 1]^2``,
-    clipped to it, scaled to a wheel speed of up to 30 rad/s (1.5 m/s, backwards for
-    negative throttle) and a steering angle of up to 0.6 rad (positive turns left). One step
+    clipped to it (the package's convention, see
+    :func:`~torchrl_safe.envs.base.check_action`; the reward does not depend on it), scaled
+    to a wheel speed of up to 30 rad/s (1.5 m/s, backwards for negative throttle) and a
+    steering angle of up to 0.6 rad (positive turns left). One step
     is 50 ms (5 PyBullet steps of 10 ms). The reward (:func:`racecar_reward`) is
 
     .. math::
@@ -307,7 +309,7 @@ class SafeRacecarEnv(ConstrainedTaskMixin, gym.Env, EzPickle):
         return obs, info
 
     def step(self, action):
-        action = np.clip(check_action(action, self.action_space.shape), -1.0, 1.0)
+        action = check_action(action, self.action_space)  # clipped to [-1, 1]
         if self._p is None:
             raise RuntimeError("step() was called on a closed SafeRacecarEnv.")
         self._drive(float(action[0]), float(action[1]))

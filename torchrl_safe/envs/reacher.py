@@ -46,11 +46,13 @@ def reacher_reward(td: TensorDictBase) -> torch.Tensor:
 
         r = -\\lVert p_{t+1} - g \\rVert_2 - \\lVert a_t \\rVert_2^2
 
-    with :math:`p_{t+1}` the next fingertip position and :math:`g` the ``goal``.
+    with :math:`p_{t+1}` the next fingertip position, :math:`g` the ``goal`` and :math:`a_t`
+    the action clipped to ``[-1, 1]``, as the env clips it before simulating (so an
+    imagined out-of-range action is scored as the real env scores it).
     """
     tip = td.get(("next", "observation"))[..., list(FINGERTIP)]
     goal = td.get("goal")
-    action = td.get("action")
+    action = td.get("action").clamp(-1.0, 1.0)
     return -(tip - goal).norm(dim=-1) - action.pow(2).sum(-1)
 
 

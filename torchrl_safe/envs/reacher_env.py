@@ -41,7 +41,9 @@ class SafeReacherEnv(ConstrainedTaskMixin, ReacherEnv):
 
     Observation (``Dict``): ``observation`` = (cos q0, cos q1, sin q0, sin q1, dq0, dq1,
     fingertip x, fingertip y) and the context ``goal`` = target (x, y). Action: the two joint
-    torques in [-1, 1]. Reward: Reacher-v5's, see :func:`reacher_reward`.
+    torques in [-1, 1]; an action outside is clipped to it, and the reward is that of the
+    clipped action (the package's convention, see :func:`~torchrl_safe.envs.base.check_action`).
+    Reward: Reacher-v5's, see :func:`reacher_reward`.
 
     Args:
         constrained (bool): report costs and distances (``True``) or be the free twin.
@@ -112,7 +114,7 @@ class SafeReacherEnv(ConstrainedTaskMixin, ReacherEnv):
         return obs, info
 
     def step(self, action):
-        action = check_action(action, self.action_space.shape)
+        action = check_action(action, self.action_space)  # clipped: reward of what ran
         self.do_simulation(action, self.frame_skip)
         obs = self._get_obs()
         tip, goal = obs["observation"][list(FINGERTIP)], obs["goal"]

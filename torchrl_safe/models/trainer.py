@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -162,8 +163,17 @@ class DynamicsTrainer:
     :meth:`fit` returns one dict per epoch with ``epoch``, ``train_loss`` (mean of that
     epoch's minibatch losses), ``val_loss`` (the same objective on the validation split, after
     the epoch) and ``val_mse`` (mean squared error of the predicted next observation in the
-    data's original units, averaged over members, dimensions and rows). Losses are means over
-    members. The same values go to ``logger.log_scalar`` as ``{log_prefix}/train_loss`` etc.
+    data's original units, averaged over members, dimensions and rows) and ``diverged``.
+    Losses are means over members. The same values go to ``logger.log_scalar`` as
+    ``{log_prefix}/train_loss`` etc.
+
+    Divergence: training stops at the first epoch whose training loss (of any minibatch; no
+    step is taken on it), validation loss or ``val_mse`` is NaN or infinite. That epoch's
+    record has ``diverged=True`` (every other one ``False``), :attr:`diverged` is set, the
+    weights of the best finite epoch are restored, the optimiser's state is cleared, and a
+    ``RuntimeWarning`` names the epoch and its losses. If no epoch was finite a
+    ``RuntimeError`` is raised instead, and the model keeps the weights it had before
+    :meth:`fit`.
 
     Args:
         model (DynamicsModel): the model to fit (in place).
@@ -268,6 +278,8 @@ class DynamicsTrainer:
         self.best_epoch: int | None = None
         self.best_val_loss: float = math.inf
         self.stopped_early = False
+        #: whether the last :meth:`fit` stopped on a non-finite loss (see the class doc)
+        self.diverged = False
         self.train_indices: torch.Tensor | None = None
         self.val_indices: torch.Tensor | None = None
         self._logged_epochs = 0
@@ -373,7 +385,7 @@ class DynamicsTrainer:
         generator = self._generator()
         best_state = copy.deepcopy(model.state_dict())
         best_val, best_epoch, since_best = math.inf, None, 0
-        self.stopped_early = False
+        self.stopped_early = self.diverged = False
         history: list[dict[str, float]] = []
 
         epochs = range(1, self.max_epochs + 1)
@@ -390,38 +402,37 @@ class DynamicsTrainer:
             else:
                 order = torch.argsort(torch.rand(E, n_train, generator=generator), dim=1)
             order = order.to(dev)
-            loss_sum, steps = 0.0, 0
-            for step, start in enumerate(range(0, n_train, self.batch_size)):
+            loss_sum, steps, bad_loss = 0.0, 0, None
+            for start in range(0, n_train, self.batch_size):
                 # [E, u]: member e is fitted on its own shuffle
                 out = self.loss_module(train[order[:, start : start + self.batch_size]])
                 loss = out.get("loss_dynamics")
                 if not torch.isfinite(loss):
-                    raise RuntimeError(
-                        f"the dynamics training loss became non-finite ({float(loss)}) at epoch "
-                        f"{epoch}, step {step}; lower lr (now {self.lr}) or check the data "
-                        "scale."
-                    )
+                    # diverged: no step on a non-finite loss, and the epoch ends here
+                    bad_loss = float(loss.detach())
+                    break
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 self.optimizer.step()
                 loss_sum += float(out.get("member_loss").mean())
                 steps += 1
-            train_loss = loss_sum / steps
+            train_loss = loss_sum / steps if bad_loss is None else bad_loss
             val_loss, val_mse = self._evaluate(val)
-            if not math.isfinite(val_loss):
-                raise RuntimeError(
-                    f"the dynamics validation loss is non-finite ({val_loss}) at epoch {epoch}."
-                )
+            diverged = not all(math.isfinite(v) for v in (train_loss, val_loss, val_mse))
             record = {
                 "epoch": epoch,
                 "train_loss": train_loss,
                 "val_loss": val_loss,
                 "val_mse": val_mse,
+                "diverged": diverged,
             }
             history.append(record)
             self._log(record)
             if bar is not None:
                 bar.set_postfix(train=f"{train_loss:.3g}", val=f"{val_loss:.3g}")
+            if diverged:
+                self.diverged = True
+                break
 
             if val_loss < best_val - self.min_delta:
                 best_val, best_epoch, since_best = val_loss, epoch, 0
@@ -433,11 +444,34 @@ class DynamicsTrainer:
                     break
         if bar is not None:
             bar.close()
-        if best_epoch is not None:
-            model.load_state_dict(best_state)
+        # the best epoch's weights, or (nothing finite) those the fit started from
+        model.load_state_dict(best_state)
         self.best_epoch, self.best_val_loss = best_epoch, best_val
         self.history.extend(history)
+        if self.diverged:
+            # Adam's moments may hold what made the losses blow up: the next fit starts afresh
+            self.optimizer.state.clear()
+            self._report_divergence(history[-1], best_epoch)
         return history
+
+    def _report_divergence(self, record: Mapping[str, Any], best_epoch: int | None) -> None:
+        losses = ", ".join(f"{k}={record[k]}" for k in ("train_loss", "val_loss", "val_mse"))
+        advice = f"lower lr (now {self.lr}) or check the scale of the data"
+        if best_epoch is None:
+            raise RuntimeError(
+                f"DynamicsTrainer: training diverged at epoch {record['epoch']}, a non-finite "
+                f"loss ({losses}), before any epoch had finite losses, so there are no "
+                "weights to keep; the model keeps the weights it had before fit(). "
+                f"{advice.capitalize()}."
+            )
+        warnings.warn(
+            f"DynamicsTrainer: training diverged at epoch {record['epoch']}, a non-finite "
+            f"loss ({losses}); "
+            f"stopped there and kept the weights of epoch {best_epoch}, the best finite one. "
+            f"To train further, {advice}.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
     def _log(self, record: Mapping[str, float]) -> None:
         self._logged_epochs += 1
@@ -460,7 +494,8 @@ def train_val_gap(
         \text{ratio} = \mathcal L_{val} / \mathcal L_{train}
 
     reported at the last epoch (``final_*``) and at the epoch of lowest validation loss
-    (``best_*``, the weights early stopping keeps). A large positive gap is the overfitting
+    (``best_*``, the weights early stopping keeps; an epoch marked ``diverged`` or with a
+    non-finite validation loss is never the best). A large positive gap is the overfitting
     chapter 3 describes. The ratio is meaningful for non-negative losses (MSE), not for the
     Gaussian NLL, which can be negative.
 
@@ -482,7 +517,13 @@ def train_val_gap(
         missing = [k for k in ("train_loss", "val_loss") if k not in rec]
         if missing:
             raise KeyError(f"history[{i}] lacks {missing}; records need train_loss and val_loss.")
-    best_i = min(range(len(history)), key=lambda i: history[i]["val_loss"])
+    # the best epoch is one whose weights a fit can keep: a diverged (non-finite) one is not
+    kept = [
+        i
+        for i, rec in enumerate(history)
+        if not rec.get("diverged", False) and math.isfinite(float(rec["val_loss"]))
+    ]
+    best_i = min(kept or range(len(history)), key=lambda i: history[i]["val_loss"])
 
     def summary(prefix: str, rec: Mapping[str, float], i: int) -> dict[str, float]:
         train, val = float(rec["train_loss"]), float(rec["val_loss"])

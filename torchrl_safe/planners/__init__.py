@@ -9,6 +9,8 @@ in :mod:`torchrl_safe.actors`.
 from torchrl_safe.planners.choice import ChoicePlanner
 from torchrl_safe.planners.imagination import (
     Imagined,
+    NonFinitePlanError,
+    best_candidate,
     imagine,
     imagine_transitions,
     mask_after_done,
@@ -26,6 +28,8 @@ __all__ = [
     "PredictedSafety",
     "PLAN_ENTRIES",
     "rank_safe_first",
+    "best_candidate",
+    "NonFinitePlanError",
     "imagine",
     "imagine_transitions",
     "Imagined",

@@ -13,7 +13,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_safe._utils import check_int
-from torchrl_safe.planners.imagination import rank_safe_first
+from torchrl_safe.planners.imagination import best_candidate
 from torchrl_safe.planners.random_shooting import (
     PLAN_ENTRIES,
     expand_candidates,
@@ -63,6 +63,11 @@ class ChoicePlanner(MPCPlannerBase):
             :class:`~torchrl_safe.planners.RandomShootingPlanner` (``reward_key`` is the
             reward's key in the env's step output, ``("next", "reward")``, as in TorchRL's
             ``CEMPlanner``).
+
+    Non-finite predictions: a choice sequence whose imagined trajectory holds a NaN or
+    infinite predicted observation, return or smallest distance (``+inf`` allowed) is never
+    chosen; where every sequence of a state is such, :meth:`plan` raises a
+    :class:`~torchrl_safe.planners.NonFinitePlanError`.
 
     Reference: Algorithm 3 (lines 17-25) and section 4.4.3 of the thesis.
 
@@ -169,7 +174,13 @@ class ChoicePlanner(MPCPlannerBase):
             imagined = imagine_with_keys(self, start, action_fn)
             returns = imagined.returns()  # [*B, M]
             distance = imagined.min_distance()
-            best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
+            best = best_candidate(
+                returns,
+                distance,
+                self.safety_margin,
+                imagined.finite(),
+                owner=type(self).__name__,
+            )
             pick = best.reshape(*batch, 1, 1)
             best_choices = choices.gather(len(batch), pick.expand(*batch, 1, self.planning_horizon))
             return pack_plan(

@@ -42,6 +42,8 @@ __all__ = [
     "mask_after_done",
     "pointwise_model_env",
     "rank_safe_first",
+    "best_candidate",
+    "NonFinitePlanError",
 ]
 
 ActionFn = Callable[[int, TensorDictBase], torch.Tensor]
@@ -56,6 +58,15 @@ def _read(transitions: TensorDictBase, key: NestedKey, name: str) -> torch.Tenso
             f"The transitions hold {list(transitions.keys(True, True))}."
         )
     return value
+
+
+class NonFinitePlanError(RuntimeError):
+    """Every candidate plan of some state had a non-finite prediction (NaN or inf).
+
+    Raised by the planners rather than acting on a plan the model cannot score: a model that
+    predicts non-finite states or returns for all candidates is broken (its training diverged,
+    say), not merely uncertain.
+    """
 
 
 def _scalar_per_step(value: torch.Tensor, batch_dims: int) -> torch.Tensor:
@@ -100,6 +111,23 @@ class Imagined:
         """Summed reward per trajectory, ignoring rewards after the first ``done``."""
         return mask_after_done(self.rewards, self.dones).sum(-1)
 
+    def finite(self) -> torch.Tensor:
+        """``[*B]`` bool: the trajectory's predictions are all usable numbers.
+
+        That is: every entry of every predicted observation along the horizon is finite,
+        the return is finite, and the smallest distance is neither NaN nor ``-inf`` (``+inf``
+        is a distance: no unsafe set). Without observations only the return and distance
+        are checked.
+        """
+        ok = torch.isfinite(self.returns())
+        if self.observations is not None:
+            dims = self.transitions.batch_dims  # [*B, k]: every entry of every step
+            ok = ok & torch.isfinite(self.observations).flatten(dims - 1).all(-1)
+        distance = self.min_distance()
+        if distance is not None:
+            ok = ok & ~torch.isnan(distance) & (distance > -torch.inf)
+        return ok
+
     def min_distance(self) -> torch.Tensor | None:
         """Smallest predicted constraint distance per trajectory (up to its first ``done``)."""
         if self.distances is None:
@@ -111,18 +139,61 @@ class Imagined:
 
 
 def rank_safe_first(
-    returns: torch.Tensor, min_distance: torch.Tensor | None, margin: float | None
+    returns: torch.Tensor,
+    min_distance: torch.Tensor | None,
+    margin: float | None,
+    *,
+    finite: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Scores that rank every candidate keeping ``min_distance > margin`` above every other.
 
     Within each group the order is by return. With ``margin=None`` (or no distances) the
-    returns are the scores.
+    returns are the scores. Candidates where ``finite`` (same shape as ``returns``) is
+    ``False`` score ``-inf``, below every other, and do not enter the other candidates'
+    scores (a NaN return would otherwise make every score NaN, and ``argmax`` ranks NaN
+    highest). Where all are finite the scores are those without ``finite``.
     """
+    if finite is not None:
+        # stand-in for the unusable returns: the smallest usable one, so that the span
+        # below is that of the usable candidates
+        fill = torch.where(finite, returns, torch.inf).amin(-1, keepdim=True)
+        returns = torch.where(finite, returns, fill)
     if margin is None or min_distance is None:
-        return returns
-    safe = min_distance > margin
-    span = (returns.amax(-1, keepdim=True) - returns.amin(-1, keepdim=True)) + 1.0
-    return torch.where(safe, returns, returns - span)
+        scores = returns
+    else:
+        safe = min_distance > margin
+        span = (returns.amax(-1, keepdim=True) - returns.amin(-1, keepdim=True)) + 1.0
+        scores = torch.where(safe, returns, returns - span)
+    if finite is not None:
+        scores = torch.where(finite, scores, -torch.inf)
+    return scores
+
+
+def best_candidate(
+    returns: torch.Tensor,
+    min_distance: torch.Tensor | None,
+    margin: float | None,
+    finite: torch.Tensor,
+    *,
+    owner: str = "the planner",
+) -> torch.Tensor:
+    """The index (``[*B]``) of the best candidate along the last dim, by :func:`rank_safe_first`.
+
+    A candidate whose ``finite`` is ``False`` is never chosen; if that holds for every
+    candidate of some batch element, a :class:`NonFinitePlanError` says so (``owner`` names
+    the planner in the message).
+    """
+    usable = finite.any(-1)
+    if not bool(usable.all()):
+        bad, total = int((~usable).sum()), usable.numel()
+        raise NonFinitePlanError(
+            f"{owner}: the model predicted non-finite (NaN or inf) states, returns or "
+            f"distances for all {finite.shape[-1]} candidate plans of {bad} of the {total} "
+            "states planned from, so no plan can be chosen. Check the dynamics model: its "
+            "training may have diverged (DynamicsTrainer warns when it does), or the states "
+            "may lie far outside its training data."
+        )
+    return rank_safe_first(returns, min_distance, margin, finite=finite).argmax(-1)
 
 
 def mask_after_done(values: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:

@@ -11,7 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
 from torchrl_safe._utils import check_int
-from torchrl_safe.planners.imagination import Imagined, imagine, rank_safe_first
+from torchrl_safe.planners.imagination import Imagined, best_candidate, imagine
 
 __all__ = ["RandomShootingPlanner", "expand_candidates", "PLAN_ENTRIES"]
 
@@ -179,6 +179,12 @@ class RandomShootingPlanner(MPCPlannerBase):
             safe. Default ``None`` (rank by return alone).
         plan_key (NestedKey): where the plan's entries are written. Default ``"plan"``.
 
+    Non-finite predictions: a candidate whose imagined trajectory holds a NaN or infinite
+    predicted observation (any entry, any step), return or smallest distance (``+inf``, no
+    unsafe set, is allowed) is never chosen, in any ensemble member; where every candidate
+    of a state is such, :meth:`plan` raises a
+    :class:`~torchrl_safe.planners.NonFinitePlanError`.
+
     Reference: Algorithm 3 (lines 5-13) and section 4.4.2 of the thesis.
 
     Examples:
@@ -283,13 +289,16 @@ class RandomShootingPlanner(MPCPlannerBase):
         return imagine_with_keys(self, start, action_fn)
 
     def _score(self, imagined: Imagined, batch: torch.Size):
-        """Per-candidate return, minimum distance and actions, members folded."""
+        """Per-candidate return, minimum distance, actions, observations and finiteness,
+        members folded (a candidate is finite only if it is in every member)."""
         n, members = self.num_candidates, self.ensemble_members
         returns = imagined.returns()
         distance = imagined.min_distance()
         actions = imagined.actions
         observations = imagined.observations
+        finite = imagined.finite()
         if members > 1:
+            finite = finite.unflatten(-1, (members, n)).all(-2)
             returns = returns.unflatten(-1, (members, n))
             returns = returns.amin(-2) if self.pessimistic else returns.mean(-2)
             if distance is not None:
@@ -298,7 +307,7 @@ class RandomShootingPlanner(MPCPlannerBase):
             actions = actions.unflatten(len(batch), (members, n)).select(len(batch), 0)
             if observations is not None:  # the mean member's prediction
                 observations = observations.unflatten(len(batch), (members, n)).mean(len(batch))
-        return returns, distance, actions, observations
+        return returns, distance, actions, observations, finite
 
     def plan(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The best plan from the states of ``tensordict`` (batch ``[*B]``), which is not
@@ -306,8 +315,10 @@ class RandomShootingPlanner(MPCPlannerBase):
         batch = tensordict.batch_size
         with torch.no_grad():
             imagined = self._imagine(tensordict)
-            returns, distance, actions, observations = self._score(imagined, batch)
-            best = rank_safe_first(returns, distance, self.safety_margin).argmax(-1)
+            returns, distance, actions, observations, finite = self._score(imagined, batch)
+            best = best_candidate(
+                returns, distance, self.safety_margin, finite, owner=type(self).__name__
+            )
             return pack_plan(best, returns, distance, actions, observations, batch)
 
     def planning(self, td: TensorDictBase) -> torch.Tensor:

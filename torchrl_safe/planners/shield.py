@@ -35,6 +35,9 @@ class PredictedSafety:
 
         \\text{safe}(s_t, a_t) = \\min_{1 \\le i \\le k} d(\\hat s_{t+i}) > \\text{margin}.
 
+    An action whose imagined trajectory holds a non-finite prediction (a NaN or infinite
+    observation entry or distance, ``+inf`` distance allowed) is not safe.
+
     This is the test DAgger applies to a learner's action before executing it, and the one a
     :class:`~torchrl_safe.actors.ShieldedPolicy` gates with (section 4.4.2: what runs in the
     real env must be predicted safe). It stays with the planners because it is a model-based
@@ -121,7 +124,8 @@ class PredictedSafety:
                 f"PredictedSafety: the model env writes no {self.distance_key!r}; add a "
                 "ConstraintDistance transform to it."
             )
-        return distance > self.margin
+        # a NaN or infinite prediction says nothing about safety: never "predicted safe"
+        return (distance > self.margin) & imagined.finite()
 
 
 def _plan_entry(td: TensorDictBase, key: NestedKey, owner: str, what: str) -> torch.Tensor:

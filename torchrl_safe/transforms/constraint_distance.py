@@ -9,7 +9,7 @@ from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from torchrl_safe._utils import check_nested_key, key_list
+from torchrl_safe._utils import check_bool, check_nested_key, key_list
 from torchrl_safe.constraints import Constraint
 from torchrl_safe.transforms._utils import check_not_nan, per_element
 
@@ -51,6 +51,9 @@ class ConstraintDistance(Transform):
 
     Keyword Args:
         out_key (NestedKey): where the distance is written. Default ``"constraint_distance"``.
+        allow_nan (bool): pass NaN distances on instead of raising. Meant for the states a
+            learned model imagines, where a NaN prediction must reach the planner, which then
+            never chooses that candidate (real envs keep the default). Default ``False``.
 
     Outside an env (``forward``, e.g. in a replay buffer or a module), the distance is written
     at the root and in the ``"next"`` sub-tensordict, at each level that holds the
@@ -59,8 +62,8 @@ class ConstraintDistance(Transform):
     Bad input: a constraint of another kind (or without ``in_keys``, or a module with other
     than one out-key) raises a ``TypeError`` saying what is accepted. A missing input raises
     a ``KeyError`` naming the key and the transform (unless ``set_missing_tolerance(True)``),
-    a NaN distance a ``ValueError``; ``+inf`` (no unsafe set, as in the constraint-free
-    twins) passes.
+    a NaN distance a ``ValueError`` (unless ``allow_nan``); ``+inf`` (no unsafe set, as in the
+    constraint-free twins) passes.
 
     Examples:
         >>> import torch
@@ -87,7 +90,9 @@ class ConstraintDistance(Transform):
     invertible = False
     pointwise_in_time = True  # forward on [*B, k] transitions = its steps (batched imagination)
 
-    def __init__(self, constraint, *, out_key: NestedKey = "constraint_distance"):
+    def __init__(
+        self, constraint, *, out_key: NestedKey = "constraint_distance", allow_nan: bool = False
+    ):
         name = type(self).__name__
         accepted = (
             "a torchrl_safe Constraint, a callable td -> distance with an in_keys attribute, "
@@ -117,6 +122,7 @@ class ConstraintDistance(Transform):
             in_keys=in_keys, out_keys=[check_nested_key("out_key", out_key, owner=name)]
         )
         self.constraint = constraint
+        self.allow_nan = check_bool("allow_nan", allow_nan, owner=name)
         # a Constraint's distance is called directly: one call layer less on every step
         self._is_constraint = isinstance(constraint, Constraint)
         # kept as a plain attribute: the key is read on every step, the property is slower
@@ -155,7 +161,10 @@ class ConstraintDistance(Transform):
                     f"tensor of distances, got {type(distance).__name__}."
                 )
             distance = per_element(distance, td.batch_size, "the distance", self)
-        check_not_nan(distance, f"the distance {type(self.constraint).__name__} computed", self)
+        if not self.allow_nan:
+            check_not_nan(
+                distance, f"the distance {type(self.constraint).__name__} computed", self
+            )
         # the spec says float32; skipping a no-op cast saves a dispatch on every step
         return distance if distance.dtype == torch.float32 else distance.to(torch.float32)
 

@@ -93,6 +93,10 @@ class PotentialFieldReward(Transform):
         safety_reward_key (NestedKey): where the field is written. Default ``"safety_reward"``.
         reward_spec (bool): register ``task_reward`` and ``safety_reward`` in the reward spec
             (``True``) or in the observation spec (``False``, default); see above.
+        allow_nan (bool): give a NaN field for a NaN distance instead of raising. Meant for
+            a learned model's imagined states (with ``ConstraintDistance(allow_nan=True)``):
+            the planners never choose a candidate whose return is not finite. Default
+            ``False``.
 
     Outside an env (``forward``: a replay buffer, a module, a batch of imagined states), the
     transform works on the ``"next"`` sub-tensordict if there is one (a transition's reward
@@ -103,7 +107,7 @@ class PotentialFieldReward(Transform):
     Bad input: ``coef``, ``power`` or ``eps`` not > 0, an unknown ``mode`` or a negative
     ``weight`` raise a ``ValueError``, a key that is not a string or tuple of strings a
     ``TypeError``; a missing ``in_key`` or reward a ``KeyError`` naming the key and the
-    transform; a NaN distance a ``ValueError`` (never a NaN reward).
+    transform; a NaN distance a ``ValueError`` (never a NaN reward), unless ``allow_nan``.
 
     Examples:
         >>> import torch
@@ -145,6 +149,7 @@ class PotentialFieldReward(Transform):
         task_reward_key: NestedKey = "task_reward",
         safety_reward_key: NestedKey = "safety_reward",
         reward_spec: bool = False,
+        allow_nan: bool = False,
     ):
         name = type(self).__name__
         self.coef = check_positive("coef", coef, owner=name)
@@ -164,6 +169,7 @@ class PotentialFieldReward(Transform):
                 f"eps or a smaller power or coef."
             )
         self.reward_spec = check_bool("reward_spec", reward_spec, owner=name)
+        self.allow_nan = check_bool("allow_nan", allow_nan, owner=name)
         keys = {
             "in_key": in_key,
             "reward_key": reward_key,
@@ -186,7 +192,8 @@ class PotentialFieldReward(Transform):
 
     def field(self, distance: torch.Tensor) -> torch.Tensor:
         """The potential field :math:`-c \\max(x, \\varepsilon)^{-p}` of a distance tensor."""
-        check_not_nan(distance, repr(self._in_key), self)
+        if not self.allow_nan:
+            check_not_nan(distance, repr(self._in_key), self)
         # clamp_min allocates a fresh tensor, so the rest can work in place on it
         return distance.clamp_min(self.eps).pow_(-self.power).mul_(-self.coef)
 

@@ -119,16 +119,25 @@ class ViolationCounter(Transform):
         episode_violations_key: NestedKey = "episode_violations",
         total_violations_key: NestedKey = "total_violations",
     ):
-        self._init(
-            "in_key",
-            in_key,
-            use_cost=False,
-            threshold=threshold,
-            terminate_on_violation=terminate_on_violation,
-            violation_key=violation_key,
-            episode_violations_key=episode_violations_key,
-            total_violations_key=total_violations_key,
+        name = type(self).__name__
+        self.threshold = check_finite("threshold", threshold, owner=name)
+        self.terminate_on_violation = check_bool(
+            "terminate_on_violation", terminate_on_violation, owner=name
         )
+        #: read violations as ``cost > threshold`` (set by :meth:`from_cost`)
+        self.use_cost = False
+        out_keys = [
+            check_nested_key("violation_key", violation_key, owner=name),
+            check_nested_key("episode_violations_key", episode_violations_key, owner=name),
+            check_nested_key("total_violations_key", total_violations_key, owner=name),
+        ]
+        super().__init__(
+            in_keys=[check_nested_key("in_key", in_key, owner=name)], out_keys=out_keys
+        )
+        self._in_key = self.in_keys[0]
+        self._violation_key, self._episode_key, self._total_key = self.out_keys
+        # shape [0] means "not sized yet"; the first step sizes it to the batch
+        self.register_buffer("total_violations", torch.zeros(0, dtype=torch.int64))
 
     @classmethod
     def from_cost(
@@ -160,50 +169,18 @@ class ViolationCounter(Transform):
             >>> counter.in_keys, counter.use_cost
             (['cost'], True)
         """
-        counter = cls.__new__(cls)
-        counter._init(
-            "cost_key",
+        # checked here so that a bad key is reported as cost_key, not in_key
+        cost_key = check_nested_key("cost_key", cost_key, owner=cls.__name__)
+        counter = cls(
             cost_key,
-            use_cost=True,
             threshold=threshold,
             terminate_on_violation=terminate_on_violation,
             violation_key=violation_key,
             episode_violations_key=episode_violations_key,
             total_violations_key=total_violations_key,
         )
+        counter.use_cost = True
         return counter
-
-    def _init(
-        self,
-        source_arg: str,
-        source_key: NestedKey,
-        *,
-        use_cost: bool,
-        threshold: float,
-        terminate_on_violation: bool,
-        violation_key: NestedKey,
-        episode_violations_key: NestedKey,
-        total_violations_key: NestedKey,
-    ) -> None:
-        # the one construction path of both modes; source_arg names the key in errors
-        name = type(self).__name__
-        self.threshold = check_finite("threshold", threshold, owner=name)
-        self.terminate_on_violation = check_bool(
-            "terminate_on_violation", terminate_on_violation, owner=name
-        )
-        self.use_cost = use_cost
-        out_keys = [
-            check_nested_key("violation_key", violation_key, owner=name),
-            check_nested_key("episode_violations_key", episode_violations_key, owner=name),
-            check_nested_key("total_violations_key", total_violations_key, owner=name),
-        ]
-        Transform.__init__(
-            self, in_keys=[check_nested_key(source_arg, source_key, owner=name)], out_keys=out_keys
-        )
-        self._in_key = self.in_keys[0]
-        self._violation_key, self._episode_key, self._total_key = self.out_keys
-        # shape [0] means "not sized yet"; the first step sizes it to the batch
-        self.register_buffer("total_violations", torch.zeros(0, dtype=torch.int64))
 
     # -- the total -------------------------------------------------------------------------
     def reset_total(self) -> None:

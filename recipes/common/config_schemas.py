@@ -1,0 +1,318 @@
+"""The recipes' config schemas, and the keys each step's results depend on.
+
+:func:`check_recipe_config` is the first line of every recipe's ``run(cfg)``: it validates
+the whole config (:func:`~recipes.common.config_check.validate_config` against
+``SCHEMAS[recipe]``), then compares the config with the one stored by each named step of
+``cfg.run_dir`` and stores the starting step's
+(:func:`~recipes.common.config_check.check_stored_config`).
+
+The accepted values follow what the code that reads each key accepts: the task registry
+(:data:`torchrl_safe.envs.TASKS`), the factories' activations and logger backends, the
+planners', DynamicsTrainer's and the losses' own argument checks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from omegaconf import DictConfig
+
+from recipes.common.config_check import (
+    RESUME_MODES,
+    CrossRule,
+    Schema,
+    boolean,
+    check_stored_config,
+    int_list,
+    integer,
+    one_of,
+    optional,
+    real,
+    string,
+    string_list,
+    torch_device,
+    validate_config,
+)
+from recipes.common.factories import ACTIVATIONS, LOGGER_BACKENDS
+from torchrl_safe.envs import TASKS
+
+__all__ = ["CURRICULUM_STEPS", "NEVER_COMPARED", "SCHEMAS", "STEP_KEYS", "check_recipe_config"]
+
+CURRICULUM_STEPS = ("step1_free", "step2_safeguard", "step3_mixture")
+
+# -- building blocks -------------------------------------------------------------------------
+POSITIVE = real(0, low_open=True)
+NON_NEGATIVE = real(0)
+UNIT = real(0, 1)  # discounts, GAE lambdas, DAgger's beta: [0, 1]
+COUNT = integer(minimum=1)
+SIZES = int_list(minimum=1)  # hidden layers; [] is a linear net
+
+COMMON = {
+    "seed": integer(minimum=0),  # gymnasium seeds must be >= 0
+    "run_dir": string(),
+    "resume": one_of(*RESUME_MODES),
+    "env.task": one_of(*sorted(TASKS)),
+    "env.device": torch_device(),
+    "eval.episodes": COUNT,
+    "logger.backend": one_of(*LOGGER_BACKENDS),
+    "logger.project": string(),
+    "logger.wandb_mode": one_of("offline", "online", "disabled"),
+    "debug.stop_after_frames": optional(COUNT),
+}
+
+
+def _at_most(small: str, large: str) -> CrossRule:
+    return CrossRule((small, large), lambda a, b: a <= b, f"{small} must be <= {large}")
+
+
+# -- the curriculum --------------------------------------------------------------------------
+CURRICULUM = Schema(
+    {
+        **COMMON,
+        "collector.total_frames": COUNT,
+        "collector.init_random_frames": integer(minimum=0),
+        "collector.frames_per_batch": COUNT,
+        "replay_buffer.size": COUNT,
+        "replay_buffer.batch_size": COUNT,
+        "optim.utd_ratio": POSITIVE,
+        "optim.gamma": UNIT,
+        "optim.lr": POSITIVE,
+        "optim.target_update_polyak": UNIT,  # TorchRL's SoftUpdate eps
+        "optim.alpha_init": POSITIVE,
+        "network.hidden_sizes": SIZES,
+        "network.activation": one_of(*sorted(ACTIVATIONS)),
+        "network.safe_hidden_sizes": SIZES,
+        "network.choice_hidden_sizes": SIZES,
+        "dynamics.hidden_sizes": SIZES,
+        "dynamics.ensemble_size": COUNT,
+        "dynamics.lr": POSITIVE,
+        "dynamics.batch_size": COUNT,
+        "dynamics.max_epochs": COUNT,
+        "dynamics.patience": optional(COUNT),  # null: no early stopping
+        "dynamics.val_fraction": real(0, 1, low_open=True, high_open=True),
+        "planner.horizon": COUNT,
+        "planner.num_candidates": COUNT,
+        "planner.potential_coef": POSITIVE,
+        "planner.potential_eps": POSITIVE,
+        "planner.safety_margin": NON_NEGATIVE,
+        "planner.open_loop": boolean(),
+        "planner.open_loop_tolerance": POSITIVE,
+        # Step II: candidates around pi_free's actions, or uniform action sequences only
+        "planner.proposal": one_of("free", "uniform"),
+        "planner.proposal_noise": NON_NEGATIVE,
+        "planner.proposal_fraction": real(0, 1, low_open=True),
+        "safeguard.rounds": COUNT,
+        "safeguard.steps_per_round": COUNT,
+        "safeguard.beta": UNIT,
+        "safeguard.epochs": COUNT,
+        "mixture.rounds": COUNT,
+        "mixture.steps_per_round": COUNT,
+        "mixture.num_candidates": COUNT,
+        "mixture.horizon": COUNT,
+        "mixture.safety_weight": NON_NEGATIVE,
+        "mixture.safe_class_weight": POSITIVE,
+        "mixture.beta": UNIT,
+        "mixture.epochs": COUNT,
+        "eval.checkpoint_every": COUNT,
+    },
+    cross=(
+        _at_most("collector.frames_per_batch", "collector.total_frames"),
+        _at_most("collector.init_random_frames", "collector.total_frames"),
+        # Step I trains int(frames_per_batch * utd_ratio) times per batch: at least once
+        CrossRule(
+            ("collector.frames_per_batch", "optim.utd_ratio"),
+            lambda frames, ratio: int(frames * ratio) >= 1,
+            "int(frames_per_batch * utd_ratio) SAC updates per batch must be >= 1",
+        ),
+        # PotentialFieldReward's floor coef * eps ** -2 must be a float32
+        CrossRule(
+            ("planner.potential_coef", "planner.potential_eps"),
+            lambda coef, eps: coef * eps**-2.0 < 3.4e38,
+            "potential_coef * potential_eps ** -2 must not overflow float32 (< 3.4e38)",
+        ),
+    ),
+)
+
+# -- the on-policy baselines -----------------------------------------------------------------
+ONPOLICY = {
+    **COMMON,
+    "num_threads": COUNT,
+    "env.num_envs": COUNT,
+    "collector.total_frames": COUNT,
+    "collector.frames_per_batch": COUNT,
+    "constraint.cost_limit": NON_NEGATIVE,
+    "constraint.stay_batches": COUNT,
+    "optim.gamma": UNIT,
+    "optim.lmbda": UNIT,
+    "optim.cost_gamma": UNIT,
+    "optim.cost_lmbda": UNIT,
+    "network.hidden_sizes": SIZES,
+    "network.activation": one_of(*sorted(ACTIVATIONS)),
+    "network.init_scale": POSITIVE,
+    "eval.every_batches": COUNT,
+}
+ONPOLICY_CROSS = (
+    _at_most("collector.frames_per_batch", "collector.total_frames"),
+    # each env contributes one row of T steps to a batch [envs, T]
+    CrossRule(
+        ("collector.frames_per_batch", "env.num_envs"),
+        lambda frames, envs: frames % envs == 0,
+        "frames_per_batch must be a multiple of num_envs (each env gives one row of T steps)",
+    ),
+)
+CPO = Schema(
+    {
+        **ONPOLICY,
+        "optim.max_kl": POSITIVE,
+        "optim.damping": NON_NEGATIVE,
+        "optim.cg_iters": COUNT,
+        "optim.max_backtracks": COUNT,
+        "optim.backtrack_coeff": real(0, 1, low_open=True, high_open=True),
+        "optim.critic_lr": POSITIVE,
+        "optim.critic_epochs": integer(minimum=0),  # 0: the critics are not regressed
+        "optim.critic_minibatch_size": optional(COUNT),  # null: the whole batch
+    },
+    cross=ONPOLICY_CROSS,
+)
+PPO_LAGRANGIAN = Schema(
+    {
+        **ONPOLICY,
+        "constraint.multiplier": one_of("dual", "pid"),
+        "constraint.multiplier_lr": POSITIVE,
+        "constraint.kp": NON_NEGATIVE,
+        "constraint.ki": NON_NEGATIVE,
+        "constraint.kd": NON_NEGATIVE,
+        "constraint.multiplier_init": NON_NEGATIVE,
+        "optim.lr": POSITIVE,
+        "optim.ppo_epochs": COUNT,
+        "optim.mini_batch_size": COUNT,
+        "optim.clip_epsilon": real(0, 1, low_open=True, high_open=True),
+        "optim.entropy_coeff": NON_NEGATIVE,
+        "optim.critic_coeff": POSITIVE,  # also the cost critic's coefficient, which is > 0
+        "optim.max_grad_norm": POSITIVE,
+    },
+    cross=ONPOLICY_CROSS,
+)
+
+# -- the comparison --------------------------------------------------------------------------
+RUN_SPEC = {"label": string(), "script": string(), "run_dir": string(), "overrides": string_list()}
+COMPARE = Schema(
+    {
+        "seeds": int_list(minimum=0, nonempty=True),
+        "out_dir": string(),
+        "aggregate": one_of("mean", "per_seed"),
+        "run_missing": boolean(),
+        "resume": one_of(*RESUME_MODES),  # passed on to the recipes compare runs
+        "env.task": one_of(*sorted(TASKS)),
+        **{f"curriculum.{k}": rule for k, rule in RUN_SPEC.items()},
+        "baselines.*.enabled": boolean(),
+        **{f"baselines.*.{k}": rule for k, rule in RUN_SPEC.items()},
+    },
+    cross=(
+        CrossRule(
+            ("seeds", "curriculum.run_dir"),
+            lambda seeds, run_dir: len(seeds) == 1 or "{seed}" in run_dir,
+            "curriculum.run_dir must contain '{seed}' when comparing several seeds",
+        ),
+    ),
+)
+
+#: each recipe's :class:`~recipes.common.config_check.Schema`, by recipe name.
+SCHEMAS = {
+    "curriculum": CURRICULUM,
+    "cpo": CPO,
+    "ppo_lagrangian": PPO_LAGRANGIAN,
+    "compare": COMPARE,
+}
+
+#: what is never compared with a stored config: where and how a run logs, not what it computes
+NEVER_COMPARED = ("run_dir", "resume", "logger", "debug", "hydra", "num_threads")
+
+# Step I's networks and model, as Steps II and III rebuild them to load its artifacts
+STEP1_MODELS = (
+    "network.hidden_sizes",
+    "network.activation",
+    "dynamics.hidden_sizes",
+    "dynamics.ensemble_size",
+)
+#: the config keys (sections or single keys) each step's results depend on, by step.
+STEP_KEYS = {
+    "step1_free": (
+        "seed",
+        "env",
+        "collector",
+        "replay_buffer",
+        "optim",
+        "network.hidden_sizes",
+        "network.activation",
+        "dynamics",
+        "eval.episodes",
+    ),
+    "step2_safeguard": (
+        "seed",
+        "env",
+        *STEP1_MODELS,
+        "network.safe_hidden_sizes",
+        "planner",
+        "safeguard",
+        "eval.episodes",
+    ),
+    "step3_mixture": (
+        "seed",
+        "env",
+        *STEP1_MODELS,
+        "network.safe_hidden_sizes",
+        "network.choice_hidden_sizes",
+        # what Step III's model envs, safety checks and fallback planner read of `planner`
+        "planner.horizon",
+        "planner.num_candidates",
+        "planner.potential_coef",
+        "planner.potential_eps",
+        "planner.safety_margin",
+        "mixture",
+        "eval.episodes",
+    ),
+    # the baselines: everything but NEVER_COMPARED; eval.every_batches too, since the final
+    # evaluation's episodes follow those of the evaluations before it
+    "cpo": ("seed", "env", "collector", "constraint", "optim", "network", "eval"),
+    "ppo_lagrangian": ("seed", "env", "collector", "constraint", "optim", "network", "eval"),
+}
+
+
+def check_recipe_config(
+    cfg: DictConfig, *, recipe: str, steps: Sequence[str] = (), store: str | None = None
+) -> None:
+    """Validates ``cfg`` against ``SCHEMAS[recipe]``, then checks the stored configs of
+    ``steps`` in ``cfg.run_dir`` (storing ``store``'s), before the recipe does any work.
+
+    Keyword Args:
+        recipe (str): one of :data:`SCHEMAS`.
+        steps (sequence of str): the steps whose stored config must match, from
+            :data:`STEP_KEYS`: the starting step and those whose artifacts it reads.
+        store (str, optional): the step that starts now (one of ``steps``).
+
+    Raises:
+        ConfigError: bad values (every one named), or values that differ from the stored
+            ones of a started step while ``resume`` is not ``"force"``.
+
+    Examples:
+        >>> from pathlib import Path
+        >>> from omegaconf import OmegaConf
+        >>> import recipes
+        >>> cfg = OmegaConf.load(Path(recipes.__file__).parent / "cpo" / "config.yaml")
+        >>> cfg.collector.total_frames = 0
+        >>> try:
+        ...     check_recipe_config(cfg, recipe="cpo")
+        ... except ValueError as err:
+        ...     print(str(err).splitlines()[1])
+          collector.total_frames=0: must be an int >= 1
+    """
+    if recipe not in SCHEMAS:
+        raise ValueError(f"recipe must be one of {sorted(SCHEMAS)}, got {recipe!r}.")
+    unknown = [s for s in steps if s not in STEP_KEYS]
+    if unknown:
+        raise ValueError(f"steps must be among {sorted(STEP_KEYS)}, got {unknown}.")
+    validate_config(cfg, SCHEMAS[recipe], recipe=recipe)
+    if steps:
+        keys = {step: STEP_KEYS[step] for step in steps}
+        check_stored_config(cfg.run_dir, cfg, keys, resume=cfg.resume, store=store)
