@@ -162,9 +162,7 @@ class ConstraintDistance(Transform):
                 )
             distance = per_element(distance, td.batch_size, "the distance", self)
         if not self.allow_nan:
-            check_not_nan(
-                distance, f"the distance {type(self.constraint).__name__} computed", self
-            )
+            check_not_nan(distance, f"the distance {type(self.constraint).__name__} computed", self)
         # the spec says float32; skipping a no-op cast saves a dispatch on every step
         return distance if distance.dtype == torch.float32 else distance.to(torch.float32)
 
