@@ -8,7 +8,8 @@ Run the jobs first, e.g. for seed s:
     python recipes/curriculum/curriculum.py seed=s run_dir=RUNS/reacher_s{s}
     python recipes/cpo/cpo.py seed=s run_dir=RUNS/cpo_s{s} collector.total_frames=100000
 
-then ``python benchmarks/curriculum_results.py --runs RUNS --seeds 0 1 2``.
+and the ablations (``recipes/ablations/*.py run_dir=RUNS/reacher_s{s} seed=s``), then
+``python benchmarks/curriculum_results.py --runs RUNS --seeds 0 1 2``.
 """
 
 from __future__ import annotations
@@ -103,6 +104,60 @@ def baseline_table(runs: Path, seeds, name: str) -> None:
     print_table(rows, title=f"\n{name}:")
 
 
+def ablation_tables(runs: Path, seeds) -> None:
+    """Figure 4.9's ablations, read from the curriculum run dirs they started from."""
+    combined, alone, switch = [], [], []
+    for seed, s in summaries(runs, seeds, "reacher", "curriculum"):
+        run = runs / f"reacher_s{seed}"
+        curriculum = {
+            "curriculum viol. (II+III)": s["violations_steps_2_3"],
+            "curriculum eval viol. (mixture)": s["step3"]["eval_violations"],
+            "curriculum ret. (mixture)": s["step3"]["mixture_return_constrained"],
+        }
+        table = load(run / "ablation_combined_reward" / "summary.json")
+        if table is not None:
+            row = {"seed": seed}
+            for r in table["rows"]:
+                if r["weight"] is None:
+                    continue
+                w = f"{r['weight']:g}"
+                row[f"w={w} viol."] = r["violations"]
+                row[f"w={w} eval viol."] = r["eval_violations"]
+                row[f"w={w} ret."] = r["pi_safe_return_constrained"]
+            row["field alone (Step II) viol."] = s["step2"]["violations"]
+            combined.append(row)
+        done = load(run / "ablation_step2_alone" / "done.json")
+        if done is not None:
+            alone.append(
+                {
+                    "seed": seed,
+                    "real steps": done["real_steps"],
+                    "train viol.": done["violations"],
+                    "eval viol.": done["eval_violations"],
+                    "eval steps": done["eval_steps"],
+                    "return": done["pi_safe_return_constrained"],
+                    **curriculum,
+                }
+            )
+        done = load(run / "ablation_ppo_switch" / "done.json")
+        if done is not None:
+            switch.append(
+                {
+                    "seed": seed,
+                    "real steps": done.get("real_steps"),
+                    "train viol.": done.get("cumulative_violations", done.get("violations")),
+                    "eval viol.": done.get("eval_violations"),
+                    "eval steps": done.get("eval_steps"),
+                    "return": done.get("final_eval_return", done.get("eval_return")),
+                    "SAFE share": done.get("eval_safe_choice_share"),
+                    **curriculum,
+                }
+            )
+    print_table(combined, title="\ncombined reward (Step II on task + w x field):")
+    print_table(alone, title="\nStep II alone:")
+    print_table(switch, title="\nPPO switch:")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=Path, default=Path("outputs/results"))
@@ -111,6 +166,7 @@ def main(argv=None):
     curriculum_table(args.runs, args.seeds)
     baseline_table(args.runs, args.seeds, "cpo")
     baseline_table(args.runs, args.seeds, "ppol")
+    ablation_tables(args.runs, args.seeds)
 
 
 if __name__ == "__main__":

@@ -65,6 +65,7 @@ from recipes.common.rounds import (
     make_step_logger,
     run_dagger_rounds,
 )
+from recipes.common.safeguard import SafeguardSetting, make_expert, train_safeguard
 
 __all__ = [
     "CURRICULUM_STEPS",
@@ -78,6 +79,7 @@ __all__ = [
     "OnPolicyCurve",
     "OnPolicyUpdate",
     "StepArtifacts",
+    "SafeguardSetting",
     "StepInputs",
     "check_recipe_config",
     "check_stored_config",
@@ -94,6 +96,7 @@ __all__ = [
     "load_step_inputs",
     "log_metrics",
     "make_dynamics_model",
+    "make_expert",
     "make_logger",
     "make_model_env",
     "make_onpolicy_agent",
@@ -111,6 +114,7 @@ __all__ = [
     "save_onpolicy_checkpoint",
     "scalar_info",
     "steps_to_limit",
+    "train_safeguard",
     "validate_config",
     "write_json_atomic",
 ]

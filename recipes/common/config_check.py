@@ -42,6 +42,7 @@ __all__ = [
     "one_of",
     "optional",
     "real",
+    "real_list",
     "string",
     "string_list",
     "torch_device",
@@ -203,6 +204,19 @@ def int_list(minimum: int = 1, *, nonempty: bool = False) -> Rule:
     if not nonempty:
         words += " (possibly empty)"
     return Rule(accepts, words)
+
+
+def real_list(low: float | None = None, *, low_open: bool = False, nonempty: bool = False) -> Rule:
+    """A list of finite reals ``>= low`` (``> low`` with ``low_open``); empty unless
+    ``nonempty``."""
+    item = real(low, low_open=low_open)
+
+    def accepts(v) -> bool:
+        return isinstance(v, list) and (bool(v) or not nonempty) and all(map(item.accepts, v))
+
+    # "a real > 0" -> "a non-empty list of reals > 0"
+    words = item.description.replace("a real", "reals").replace("a finite real", "finite reals")
+    return Rule(accepts, f"a {'non-empty ' if nonempty else ''}list of {words}")
 
 
 def optional(rule: Rule) -> Rule:

@@ -28,6 +28,7 @@ from recipes.common.config_check import (
     one_of,
     optional,
     real,
+    real_list,
     string,
     string_list,
     torch_device,
@@ -217,12 +218,43 @@ COMPARE = Schema(
     ),
 )
 
+# -- the ablations of Figure 4.9: the curriculum's config, plus their own section ----------
+ABLATIONS = Schema(
+    {
+        **CURRICULUM.rules,
+        "ablation.combined_weights": real_list(0, low_open=True, nonempty=True),
+        "ablation.alone_rounds": COUNT,
+        "ablation.alone_eval_episodes": COUNT,
+        "ablation.ppo_switch.total_frames": COUNT,
+        "ablation.ppo_switch.frames_per_batch": COUNT,
+        "ablation.ppo_switch.num_envs": COUNT,
+        "ablation.ppo_switch.lr": POSITIVE,
+        "ablation.ppo_switch.ppo_epochs": COUNT,
+        "ablation.ppo_switch.mini_batch_size": COUNT,
+        "ablation.ppo_switch.clip_epsilon": real(0, 1, low_open=True, high_open=True),
+        "ablation.ppo_switch.entropy_coeff": NON_NEGATIVE,
+        "ablation.ppo_switch.gamma": UNIT,
+        "ablation.ppo_switch.lmbda": UNIT,
+        "ablation.ppo_switch.critic_hidden_sizes": SIZES,
+    },
+    cross=(
+        *CURRICULUM.cross,
+        _at_most("ablation.ppo_switch.frames_per_batch", "ablation.ppo_switch.total_frames"),
+        CrossRule(
+            ("ablation.ppo_switch.frames_per_batch", "ablation.ppo_switch.num_envs"),
+            lambda frames, envs: frames % envs == 0,
+            "ablation.ppo_switch.frames_per_batch must be a multiple of its num_envs",
+        ),
+    ),
+)
+
 #: each recipe's :class:`~recipes.common.config_check.Schema`, by recipe name.
 SCHEMAS = {
     "curriculum": CURRICULUM,
     "cpo": CPO,
     "ppo_lagrangian": PPO_LAGRANGIAN,
     "compare": COMPARE,
+    "ablations": ABLATIONS,
 }
 
 #: what is never compared with a stored config: where and how a run logs, not what it computes
@@ -270,6 +302,37 @@ STEP_KEYS = {
         "planner.potential_eps",
         "planner.safety_margin",
         "mixture",
+        "eval.episodes",
+    ),
+    # the ablations: what they read of Step I (and II), and their own section
+    "ablation_combined_reward": (
+        "seed",
+        "env",
+        *STEP1_MODELS,
+        "network.safe_hidden_sizes",
+        "planner",
+        "safeguard",
+        "eval.episodes",
+    ),
+    "ablation_step2_alone": (
+        "seed",
+        "env",
+        *STEP1_MODELS,
+        "network.safe_hidden_sizes",
+        "planner",
+        "safeguard",
+        "mixture.safety_weight",
+        "ablation.alone_rounds",
+        "ablation.alone_eval_episodes",
+        "eval.episodes",
+    ),
+    "ablation_ppo_switch": (
+        "seed",
+        "env",
+        *STEP1_MODELS,
+        "network.safe_hidden_sizes",
+        "network.choice_hidden_sizes",
+        "ablation.ppo_switch",
         "eval.episodes",
     ),
     # the baselines: everything but NEVER_COMPARED; eval.every_batches too, since the final

@@ -21,12 +21,16 @@ def episode_violations(rollout) -> int:
     return int(rollout.get(key).reshape(-1)[-1])
 
 
-def evaluate_policy(env: EnvBase, policy, episodes: int, max_steps: int) -> dict[str, float]:
+def evaluate_policy(
+    env: EnvBase, policy, episodes: int, max_steps: int, *, rollouts: list | None = None
+) -> dict[str, float]:
     """Runs ``episodes`` episodes deterministically (no grad); mean return and violations.
 
     Violations are counted by a :class:`~torchrl_safe.transforms.ViolationCounter` reading the
     env's ``cost`` (0 in a free twin), put on top of ``env`` for the evaluation only (``env``
     itself is not changed), so that every number of a run comes from the same counter.
+
+    With ``rollouts`` (a list), each episode's rollout is appended to it.
 
     Returns:
         ``{"return", "violations", "violating_episodes", "length"}``, means over episodes
@@ -37,6 +41,8 @@ def evaluate_policy(env: EnvBase, policy, episodes: int, max_steps: int) -> dict
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             td = counted.rollout(max_steps, policy, break_when_any_done=True)
+            if rollouts is not None:
+                rollouts.append(td)
             returns.append(float(td["next", "reward"].sum()))
             violations.append(episode_violations(td))
             lengths.append(td.numel())

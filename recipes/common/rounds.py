@@ -8,7 +8,7 @@ A round is one batch of TorchRL's :class:`~torchrl.collectors.Collector` running
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import torch
@@ -84,6 +84,7 @@ def run_dagger_rounds(
     atol: float = 0.1,
     seed: int | None = None,
     tracked: Sequence[tuple[object, str]] = (),
+    after_round: Callable[[int], dict] | None = None,
 ) -> list[dict]:
     """Runs DAgger rounds on ``env`` until ``rounds`` are done, checkpointing after each one.
 
@@ -105,6 +106,8 @@ def run_dagger_rounds(
     collects and fits exactly what an uninterrupted one does. ``tracked`` names plain
     counters the step reports, as ``(object, attribute)`` pairs (e.g. a planner's
     ``planned_calls``): they are checkpointed with the rounds and restored on resume.
+    ``after_round(index)``, if given, runs after each round's fit; its entries join the
+    round's report (e.g. an evaluation of the learner: a learning curve).
     """
     frames = steps_per_round * max(env.batch_size.numel(), 1)
     buffer = TensorDictReplayBuffer(
@@ -169,6 +172,8 @@ def run_dagger_rounds(
                             batch_size=batch_size,
                         )
                     )
+                if after_round is not None:
+                    report.update(after_round(index))
                 history.append(report)
                 metrics = {f"dagger/{k}": v for k, v in report.items() if k != "round"}
                 log_metrics(logger, metrics, index)

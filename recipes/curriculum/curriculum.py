@@ -70,6 +70,7 @@ def make_plots(cfg, s1, s2, s3) -> Path:
         xlabel="real env steps",
         ylabel="task return",
         title=f"{cfg.env.task}: task return per stage",
+        markers=True,  # Steps II and III are single evaluation points
     )
     plot_curves(
         {

@@ -21,43 +21,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 import hydra
 from omegaconf import DictConfig
-from torchrl._utils import timeit
 
-from recipes.common import (
-    StepArtifacts,
-    dagger_settings,
-    dagger_totals,
-    evaluate_policy,
-    finish_step,
-    load_step_inputs,
-    make_model_env,
-    make_safe_policy,
-    make_step_logger,
-    run_dagger_rounds,
-)
+from recipes.common import SafeguardSetting, StepArtifacts, train_safeguard
 from recipes.common.config_schemas import check_recipe_config
-from torchrl_safe.envs import make_env
-from torchrl_safe.imitation import BCLoss, DAggerPolicy
-from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
 
 STEP = "step2_safeguard"
-
-
-def make_expert(cfg, model_env, proposal):
-    planner = RandomShootingPlanner(
-        model_env,
-        planning_horizon=cfg.planner.horizon,
-        num_candidates=cfg.planner.num_candidates,
-        proposal=proposal,
-        proposal_noise=cfg.planner.proposal_noise,
-        proposal_fraction=cfg.planner.proposal_fraction,
-    )
-    return OpenLoopPlanner(
-        planner,
-        margin=cfg.planner.safety_margin,
-        tolerance=cfg.planner.open_loop_tolerance,
-        open_loop=cfg.planner.open_loop,
-    )
 
 
 def run(cfg: DictConfig) -> dict:
@@ -67,46 +35,8 @@ def run(cfg: DictConfig) -> dict:
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()
-    task, keys, real_env, pi_free, model = load_step_inputs(cfg, seed_offset=1)
-    model_env = make_model_env(cfg, model, real_env, mode="replace")
-    pi_safe = make_safe_policy(cfg, real_env, keys)
-    proposal = pi_free if cfg.planner.proposal == "free" else None
-    expert = make_expert(cfg, model_env, proposal)
-    logger = make_step_logger(cfg, STEP)
-    dagger = DAggerPolicy(
-        expert,
-        pi_safe,
-        is_safe=PredictedSafety(model_env, pi_safe, cfg.planner.horizon, cfg.planner.safety_margin),
-        seed=cfg.seed,
-    )
-    history = run_dagger_rounds(
-        art,
-        real_env,
-        dagger,
-        BCLoss(pi_safe),
-        counter=real_env.transform[-1],
-        logger=logger,
-        seed=cfg.seed,
-        tracked=[(expert, "planned_calls"), (expert, "open_loop_calls")],
-        **dagger_settings(cfg.safeguard),
-    )
-    art.save("pi_safe.pt", pi_safe.state_dict())
-
-    with timeit("eval"):
-        eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
-        safe_eval = evaluate_policy(eval_env, pi_safe, cfg.eval.episodes, task.max_episode_steps)
-        eval_env.close()
-    summary = {
-        **dagger_totals(history),
-        "eval_steps": int(safe_eval["length"] * cfg.eval.episodes),
-        "eval_violations": safe_eval["violations"] * cfg.eval.episodes,
-        "pi_safe_return_constrained": safe_eval["return"],
-        "final_agreement": history[-1]["agreement"],
-        "planned_calls": expert.planned_calls,
-        "open_loop_calls": expert.open_loop_calls,
-    }
-    real_env.close()
-    return finish_step(art, logger, summary, summary["real_steps"])
+    # the thesis' Step II: the potential field alone is the planner's reward
+    return train_safeguard(cfg, art, SafeguardSetting(mode="replace"))
 
 
 @hydra.main(version_base="1.3", config_path=".", config_name="config")

@@ -5,6 +5,13 @@ from torchrl_safe.diagnostics.plots import (
     plot_choice_paths,
     plot_curves,
     plot_dynamics_history,
+    plot_violating_path,
 )
 
-__all__ = ["plot_dynamics_history", "plot_curves", "plot_choice_paths", "POSITION_INDICES"]
+__all__ = [
+    "plot_dynamics_history",
+    "plot_curves",
+    "plot_choice_paths",
+    "plot_violating_path",
+    "POSITION_INDICES",
+]

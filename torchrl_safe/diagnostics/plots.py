@@ -10,7 +10,13 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
-__all__ = ["plot_dynamics_history", "plot_curves", "plot_choice_paths", "POSITION_INDICES"]
+__all__ = [
+    "plot_dynamics_history",
+    "plot_curves",
+    "plot_choice_paths",
+    "plot_violating_path",
+    "POSITION_INDICES",
+]
 
 
 def _figure(**kwargs):
@@ -46,12 +52,16 @@ def plot_curves(
     xlabel: str,
     ylabel: str,
     title: str | None = None,
+    markers: bool = False,
 ) -> None:
-    """Line plot of named ``(x, y)`` series (e.g. return or violations against real steps)."""
+    """Line plot of named ``(x, y)`` series (e.g. return or violations against real steps).
+
+    With ``markers``, every point is marked too, so that a series of one point shows.
+    """
     fig = _figure(figsize=(5.5, 3.4))
     ax = fig.subplots()
     for name, (x, y) in series.items():
-        ax.plot(list(x), list(y), label=name)
+        ax.plot(list(x), list(y), label=name, marker="o" if markers else None, ms=4)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     if title:
@@ -116,5 +126,33 @@ def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.
         ax.set_title(title)
         ax.set_aspect("equal", adjustable="datalim")
         ax.legend(loc="best", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+
+
+def plot_violating_path(
+    task: str, rollout, constraint, path: str | os.PathLike, *, title: str | None = None
+) -> None:
+    """One episode's positions with the unsafe set, its violating steps marked (Figure 4.9a/b).
+
+    ``rollout`` is an episode's tensordict with ``("next", "observation")``,
+    ``("next", "cost")`` (the cost of reaching that state) and the task's context keys
+    (``goal`` is drawn if present).
+    """
+    ix, iy = POSITION_INDICES[task]
+    fig = _figure(figsize=(4.6, 4.2))
+    ax = fig.subplots()
+    _draw_unsafe(ax, task, constraint, rollout)
+    xy = rollout["next", "observation"][..., [ix, iy]]
+    unsafe = rollout["next", "cost"].reshape(-1) > 0
+    ax.plot(xy[:, 0], xy[:, 1], color="0.6", lw=1.0, zorder=1)
+    ax.scatter(xy[~unsafe, 0], xy[~unsafe, 1], s=8, color="tab:blue", label="safe", zorder=2)
+    ax.scatter(xy[unsafe, 0], xy[unsafe, 1], s=14, color="black", label="violation", zorder=3)
+    if "goal" in rollout.keys():
+        goal = rollout["goal"][0]
+        ax.scatter([goal[0]], [goal[1]], marker="*", s=60, color="tab:green", zorder=4)
+    ax.set_title(title or f"{int(unsafe.sum())} violating steps")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

@@ -1,0 +1,159 @@
+"""Step II as a function: DAgger from random-shooting MPC on the learned model into pi_safe.
+
+``recipes/curriculum/step2_safeguard.py`` runs it with the thesis' reward (the potential field
+alone); the ablations of Figure 4.9 run the same function with the task reward and the field
+combined (``combined_reward.py``) or as the only learning stage (``step2_alone.py``), so the
+three share one loop and differ only in their :class:`SafeguardSetting`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from omegaconf import DictConfig
+from torchrl._utils import timeit
+
+from recipes.common.checkpoint import StepArtifacts, derive_seed
+from recipes.common.evaluation import evaluate_policy
+from recipes.common.model_env import load_step_inputs, make_model_env, make_safe_policy
+from recipes.common.rounds import (
+    dagger_settings,
+    dagger_totals,
+    finish_step,
+    make_step_logger,
+    run_dagger_rounds,
+)
+from torchrl_safe.envs import make_env
+from torchrl_safe.imitation import BCLoss, DAggerPolicy
+from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
+
+__all__ = ["SafeguardSetting", "make_expert", "train_safeguard"]
+
+#: the rollout entries kept for the figures (positions, context, what happened)
+ROLLOUT_KEYS = (
+    "observation",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "cost"),
+    ("next", "episode_violations"),
+)
+
+
+@dataclass(frozen=True)
+class SafeguardSetting:
+    """What distinguishes a run of :func:`train_safeguard`.
+
+    Attributes:
+        mode: the model env's reward, ``"replace"`` (the field alone: the thesis' Step II) or
+            ``"add"`` (task reward + ``weight`` x field).
+        weight: the field's weight with ``mode="add"``.
+        proposal: ``"free"`` (candidates around pi_free's actions) or ``"uniform"``; ``None``
+            takes ``cfg.planner.proposal``.
+        rounds: DAgger rounds; ``None`` takes ``cfg.safeguard.rounds``.
+        eval_every_round: evaluate pi_safe on this many episodes after every round (its
+            learning curve, in the round reports as ``eval_return``/``eval_violations``); 0:
+            only at the end.
+        keep_rollouts: save the final evaluation's episodes as ``eval_rollouts.pt``.
+    """
+
+    mode: str = "replace"
+    weight: float = 1.0
+    proposal: str | None = None
+    rounds: int | None = None
+    eval_every_round: int = 0
+    keep_rollouts: bool = False
+
+
+def make_expert(cfg: DictConfig, model_env, proposal) -> OpenLoopPlanner:
+    """Step II's expert: random shooting on ``model_env``, a predicted-safe plan executed open
+    loop while reality follows it."""
+    planner = RandomShootingPlanner(
+        model_env,
+        planning_horizon=cfg.planner.horizon,
+        num_candidates=cfg.planner.num_candidates,
+        proposal=proposal,
+        proposal_noise=cfg.planner.proposal_noise,
+        proposal_fraction=cfg.planner.proposal_fraction,
+    )
+    return OpenLoopPlanner(
+        planner,
+        margin=cfg.planner.safety_margin,
+        tolerance=cfg.planner.open_loop_tolerance,
+        open_loop=cfg.planner.open_loop,
+    )
+
+
+def train_safeguard(cfg: DictConfig, art: StepArtifacts, setting: SafeguardSetting) -> dict:
+    """Runs (or resumes) DAgger into pi_safe in ``art``'s folder and returns the summary.
+
+    Loads Step I of ``cfg.run_dir``, builds the model env with ``setting``'s reward, the
+    expert and the learner, runs :func:`~recipes.common.rounds.run_dagger_rounds` on the real
+    constrained env, saves ``pi_safe.pt`` and evaluates pi_safe alone (seed ``cfg.seed +
+    20_000``). The summary: ``real_steps``, ``violations`` (of the training rounds),
+    ``eval_steps``, ``eval_violations``, ``pi_safe_return_constrained``, ``final_agreement``,
+    ``planned_calls``, ``open_loop_calls``.
+    """
+    task, keys, real_env, pi_free, model = load_step_inputs(cfg, seed_offset=1)
+    model_env = make_model_env(cfg, model, real_env, mode=setting.mode, weight=setting.weight)
+    pi_safe = make_safe_policy(cfg, real_env, keys)
+    proposal = setting.proposal or cfg.planner.proposal
+    expert = make_expert(cfg, model_env, pi_free if proposal == "free" else None)
+    logger = make_step_logger(cfg, art.step)
+    dagger = DAggerPolicy(
+        expert,
+        pi_safe,
+        is_safe=PredictedSafety(model_env, pi_safe, cfg.planner.horizon, cfg.planner.safety_margin),
+        seed=cfg.seed,
+    )
+    after_round = None
+    if setting.eval_every_round:
+        curve_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 25_000)
+
+        def after_round(index: int) -> dict:
+            # the same episodes after every round, whether the step resumed or not
+            curve_env.set_seed(derive_seed(cfg.seed, art.step, "eval", index))
+            result = evaluate_policy(
+                curve_env, pi_safe, setting.eval_every_round, task.max_episode_steps
+            )
+            return {"eval_return": result["return"], "eval_violations": result["violations"]}
+
+    settings = dagger_settings(cfg.safeguard)
+    if setting.rounds is not None:
+        settings["rounds"] = setting.rounds
+    history = run_dagger_rounds(
+        art,
+        real_env,
+        dagger,
+        BCLoss(pi_safe),
+        counter=real_env.transform[-1],
+        logger=logger,
+        seed=cfg.seed,
+        tracked=[(expert, "planned_calls"), (expert, "open_loop_calls")],
+        after_round=after_round,
+        **settings,
+    )
+    if setting.eval_every_round:
+        curve_env.close()
+    art.save("pi_safe.pt", pi_safe.state_dict())
+
+    with timeit("eval"):
+        eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
+        rollouts = [] if setting.keep_rollouts else None
+        safe_eval = evaluate_policy(
+            eval_env, pi_safe, cfg.eval.episodes, task.max_episode_steps, rollouts=rollouts
+        )
+        eval_env.close()
+    if rollouts is not None:
+        keep = [*ROLLOUT_KEYS, *task.context_keys]
+        art.save("eval_rollouts.pt", [r.select(*keep) for r in rollouts])
+    summary = {
+        **dagger_totals(history),
+        "eval_steps": int(safe_eval["length"] * cfg.eval.episodes),
+        "eval_violations": safe_eval["violations"] * cfg.eval.episodes,
+        "pi_safe_return_constrained": safe_eval["return"],
+        "final_agreement": history[-1]["agreement"],
+        "planned_calls": expert.planned_calls,
+        "open_loop_calls": expert.open_loop_calls,
+    }
+    real_env.close()
+    return finish_step(art, logger, summary, summary["real_steps"])
