@@ -7,6 +7,7 @@ import warnings
 from pathlib import Path
 
 import pytest
+from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from recipes.common import (
@@ -29,11 +30,15 @@ CONFIGS = {
     "cpo": RECIPES / "cpo" / "config.yaml",
     "ppo_lagrangian": RECIPES / "ppo_lagrangian" / "config.yaml",
     "compare": RECIPES / "compare" / "config.yaml",
+    "ablations": RECIPES / "ablations" / "config.yaml",  # composed by hydra (a defaults list)
 }
 
 
 def load(recipe, *overrides):
     """A recipe's config.yaml (its hydra section and interpolations included) + overrides."""
+    if recipe == "ablations":
+        with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
+            return compose("ablations/config", overrides=list(overrides))
     cfg = OmegaConf.load(CONFIGS[recipe])
     return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
 
@@ -364,3 +369,15 @@ def test_script_with_a_bad_override_exits_at_once_writing_nothing(tmp_path, scri
     found = sorted(p.name for p in run_dir.iterdir()) if run_dir.exists() else []
     assert found in ([], ["hydra"]), found
     assert seconds < 60, seconds  # start-up time only: the check comes before any work
+
+
+def test_the_ablations_check_their_own_section_and_the_curriculum_keys():
+    message = refusal(
+        "ablations",
+        "ablation.combined_weights=[]",
+        "ablation.ppo_switch.frames_per_batch=999",
+        "planner.num_candidates=0",
+    )
+    assert "ablation.combined_weights=[]: must be a non-empty list of reals > 0" in message
+    assert "frames_per_batch must be a multiple of its num_envs" in message
+    assert "planner.num_candidates=0: must be an int >= 1" in message

@@ -25,3 +25,6 @@ ablation:
     gamma: 0.99
     lmbda: 0.95
     critic_hidden_sizes: [64, 64]
+    critic_coeff: 0.5  # the critic's weight in the loss, and the gradient clip: PPO-Lagrangian's
+    max_grad_norm: 0.5
+    eval_every_batches: 2  # deterministic evaluations (eval.episodes each), and one at the end

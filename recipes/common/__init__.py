@@ -40,6 +40,7 @@ from recipes.common.model_env import (
     make_safe_policy,
 )
 from recipes.common.onpolicy import (
+    OnPolicySettings,
     OnPolicyUpdate,
     load_onpolicy_checkpoint,
     run_onpolicy,
@@ -77,6 +78,7 @@ __all__ = [
     "FAULT_ENV",
     "DamagedRunError",
     "OnPolicyCurve",
+    "OnPolicySettings",
     "OnPolicyUpdate",
     "StepArtifacts",
     "SafeguardSetting",

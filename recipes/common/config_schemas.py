@@ -236,6 +236,9 @@ ABLATIONS = Schema(
         "ablation.ppo_switch.gamma": UNIT,
         "ablation.ppo_switch.lmbda": UNIT,
         "ablation.ppo_switch.critic_hidden_sizes": SIZES,
+        "ablation.ppo_switch.critic_coeff": POSITIVE,
+        "ablation.ppo_switch.max_grad_norm": POSITIVE,
+        "ablation.ppo_switch.eval_every_batches": COUNT,
     },
     cross=(
         *CURRICULUM.cross,
