@@ -6,7 +6,7 @@ from __future__ import annotations
 import shutil
 
 import pytest
-from conftest import BASELINES, CURRICULUM, copy_run, run
+from fault_runs import BASELINES, CURRICULUM, copy_run, run
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from recipes.common import DamagedRunError, StepArtifacts

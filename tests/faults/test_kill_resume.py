@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import (
+from fault_runs import (
     BASELINES,
     CURRICULUM,
     copy_run,
