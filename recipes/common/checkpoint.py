@@ -28,6 +28,7 @@ import torch
 from recipes.common.faults import fault_point
 
 __all__ = [
+    "BufferSizeError",
     "DamagedRunError",
     "StepArtifacts",
     "derive_seed",
@@ -222,7 +223,13 @@ class StepArtifacts:
             if folder.exists():  # a dump interrupted before its checkpoint: not referenced
                 shutil.rmtree(folder)
             buffer.dumps(folder)
-            state["data"] = {"folder": folder.name, "manifest": _manifest(folder)}
+            state["data"] = {
+                "folder": folder.name,
+                "manifest": _manifest(folder),
+                # what a resume with another buffer size (resume=force) must know to copy it
+                "max_size": buffer.storage.max_size,
+                "length": len(buffer),
+            }
             fault_point(f"{self.step}/dumped")
         self.save("checkpoint.pt", state)
         fault_point(f"{self.step}/checkpointed")
@@ -275,12 +282,40 @@ class StepArtifacts:
             if file_digest(path) != expected["sha256"]:
                 raise self._damaged(where, "differs from the checkpointed bytes (SHA-256)")
         try:
-            buffer.loads(folder)
+            _load_buffer(buffer, folder, data)
+        except BufferSizeError:
+            raise
         except Exception as error:
             raise self._damaged(
                 data["folder"], f"cannot be loaded ({type(error).__name__}: {error})"
             ) from error
         return state
+
+
+class BufferSizeError(ValueError):
+    """A checkpointed replay buffer holds more transitions than the buffer it should go into."""
+
+
+def _load_buffer(buffer, folder: Path, data: dict) -> None:
+    """TorchRL's ``loads`` into ``buffer``; where the run's buffer size changed since the dump
+    (a resume with ``resume=force``), the stored transitions are copied over instead."""
+    stored_size = data.get("max_size", buffer.storage.max_size)
+    if stored_size == buffer.storage.max_size:
+        buffer.loads(folder)  # exactly the dumped state: storage, writer and sampler
+        return
+    length = data["length"]
+    if length > buffer.storage.max_size:
+        raise BufferSizeError(
+            f"{folder} holds {length} transitions, more than the replay buffer's size "
+            f"{buffer.storage.max_size} (replay_buffer.size): use a size of at least {length}, "
+            "or a new run_dir."
+        )
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    stored = TensorDictReplayBuffer(storage=LazyTensorStorage(stored_size))
+    stored.loads(folder)
+    buffer.extend(stored[:length])  # in storage order (the same as insertion order unless
+    # the old buffer had wrapped around, which a buffer of the run's size never does)
 
 
 def _data_index(folder: Path) -> int:

@@ -91,3 +91,21 @@ def test_missing_step1_is_a_clear_error(tmp_path):
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode != 0
     assert "Step I is not finished" in out.stderr + out.stdout
+
+
+def test_step1_resumes_with_a_changed_budget_only_when_forced(tmp_path):
+    run("step1_free.py", tmp_path, "debug.stop_after_frames=200")
+    cmd = [sys.executable, str(RECIPES / "step1_free.py"), f"run_dir={tmp_path}", *TINY]
+    longer = [*cmd, "collector.total_frames=600"]
+    out = subprocess.run(longer, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode != 0 and "collector.total_frames: 400 -> 600" in out.stderr
+    # a smaller buffer than the stored transitions cannot take them: refused by name
+    smaller = [*cmd, "collector.total_frames=100", "resume=force"]
+    out = subprocess.run(smaller, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode != 0 and "BufferSizeError" in out.stderr
+    assert "more than the replay buffer's size 100" in out.stderr
+    # forced, the run goes on with the new budget (the replay buffer grows with it)
+    out = run("step1_free.py", tmp_path, "collector.total_frames=600", "resume=force")
+    assert "resuming at 200 frames (200 transitions)" in out
+    summary = json.loads((tmp_path / "step1_free" / "done.json").read_text())
+    assert summary["real_steps"] == 600 and summary["transitions"] == 600
