@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from recipes.common.faults import fault_point
 
@@ -34,6 +35,7 @@ __all__ = [
     "derive_seed",
     "ends_episodes",
     "file_digest",
+    "write_text_atomic",
 ]
 
 _DATA_PREFIX = "data_"
@@ -57,6 +59,16 @@ def derive_seed(seed: int, *names: object) -> int:
     """
     text = "/".join(str(part) for part in (seed, *names))
     return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "little") >> 1
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Writes ``text`` to a temporary file next to ``path``, then renames it over ``path``:
+    a crash leaves the old file or the new one, never half of one."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
 
 
 def ends_episodes(batch) -> bool:
@@ -186,11 +198,7 @@ class StepArtifacts:
 
     def write_json(self, name: str, obj: Any) -> Path:
         """Writes ``obj`` as JSON to ``<dir>/<name>`` atomically."""
-        target = self.path(name)
-        tmp = target.with_name(target.name + ".tmp")
-        tmp.write_text(json.dumps(obj, indent=1, default=float))
-        os.replace(tmp, target)
-        return target
+        return write_text_atomic(self.path(name), json.dumps(obj, indent=1, default=float))
 
     def read_json(self, name: str) -> Any:
         """Reads ``<dir>/<name>`` as JSON; a missing or unreadable file is named."""
@@ -310,8 +318,6 @@ def _load_buffer(buffer, folder: Path, data: dict) -> None:
             f"{buffer.storage.max_size} (replay_buffer.size): use a size of at least {length}, "
             "or a new run_dir."
         )
-    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
-
     stored = TensorDictReplayBuffer(storage=LazyTensorStorage(stored_size))
     stored.loads(folder)
     buffer.extend(stored[:length])  # in storage order (the same as insertion order unless

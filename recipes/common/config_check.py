@@ -27,7 +27,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from recipes.common.checkpoint import DamagedRunError
+from recipes.common.checkpoint import DamagedRunError, write_text_atomic
 
 __all__ = [
     "RESUME_MODES",
@@ -393,9 +393,7 @@ def _write_stored(path: Path, step: str, flat: Mapping[str, Any]) -> None:
         f"# The config values {step}'s results depend on, stored when it started. A rerun in\n"
         "# this run_dir with other values refuses to start unless resume=force.\n"
     )
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(header + OmegaConf.to_yaml(_nested(flat)) + _END_LINE)
-    os.replace(tmp, path)  # atomic: a crash leaves the old file or the new one, never half
+    write_text_atomic(path, header + OmegaConf.to_yaml(_nested(flat)) + _END_LINE)
 
 
 def check_stored_config(

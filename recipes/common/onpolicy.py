@@ -164,19 +164,19 @@ def save_onpolicy_checkpoint(
 
 def load_onpolicy_checkpoint(
     art: StepArtifacts, curve: OnPolicyCurve, env: EnvBase, algo: OnPolicyUpdate
-) -> bool:
+) -> torch.Tensor | None:
     """Restores what :func:`save_onpolicy_checkpoint` saved, if ``art`` has a checkpoint.
 
-    Torch's random state is restored by the caller, with
-    ``torch.set_rng_state(art.load_checkpoint()["torch_rng"])``, once everything that draws
-    at start-up is built; :func:`run_onpolicy` does.
+    Torch's random state is returned, not restored: the caller sets it
+    (``torch.set_rng_state``) once everything that draws at start-up is built, as
+    :func:`run_onpolicy` does.
 
     Returns:
-        bool: whether there was one.
+        torch.Tensor or None: the checkpoint's random state, ``None`` without a checkpoint.
     """
     checkpoint = art.load_checkpoint()
     if checkpoint is None:
-        return False
+        return None
     if "torch_rng" not in checkpoint:
         raise DamagedRunError(
             f"{art.path('checkpoint.pt')}: has no random state (written by another version); "
@@ -187,7 +187,7 @@ def load_onpolicy_checkpoint(
         optimizer.load_state_dict(checkpoint["optimizers"][name])
     curve.load_state_dict(checkpoint["curve"])
     find_violation_counter(env).load_state_dict(checkpoint["violation_counter"])
-    return True
+    return checkpoint["torch_rng"]
 
 
 def run_onpolicy(
@@ -245,8 +245,8 @@ def run_onpolicy(
     curve = OnPolicyCurve(s.cost_limit, s.stay_batches)
     logger = make_step_logger(cfg, step)
 
-    resumed = load_onpolicy_checkpoint(art, curve, train_env, algo)
-    if resumed:
+    rng_state = load_onpolicy_checkpoint(art, curve, train_env, algo)
+    if rng_state is not None:
         print(f"[{step}] resuming at {curve.frames} frames ({curve.batches} batches)")
         # the episodes an uninterrupted run starts after this checkpoint (see below)
         train_env.set_seed(derive_seed(cfg.seed, step, curve.batches))
@@ -261,8 +261,8 @@ def run_onpolicy(
         auto_register_policy_transforms=False,
     )
 
-    if resumed:  # after the collector, whose start may draw random numbers
-        torch.set_rng_state(art.load_checkpoint()["torch_rng"])
+    if rng_state is not None:  # after the collector, whose start may draw random numbers
+        torch.set_rng_state(rng_state)
 
     def evaluate(rollouts=None) -> dict:
         # seeded per evaluation, so that a resumed run evaluates on the same episodes

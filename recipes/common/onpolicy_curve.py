@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
+from recipes.common.checkpoint import write_text_atomic
 from torchrl_safe.objectives import episode_cost_estimate
 
 __all__ = [
@@ -92,12 +93,8 @@ def scalar_info(info: TensorDictBase, prefix: str = "") -> dict[str, float | str
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
-    """``json.dump`` to a temporary file next to ``path``, then rename it over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=float))
-    os.replace(tmp, path)
-    return path
+    """``obj`` as JSON to ``path``, atomically (:func:`write_text_atomic`)."""
+    return write_text_atomic(path, json.dumps(obj, indent=1, default=float))
 
 
 def _finished(data: TensorDictBase, key) -> list[float]:
