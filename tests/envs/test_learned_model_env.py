@@ -146,6 +146,9 @@ def test_imagine_transitions_equals_env_step(task, ensemble_size, per_step):
     # the batched hook, then the point-wise transforms' forward on its [B, k] output, gives
     # what env.step gives step by step: observations, rewards, dones, distances
     real, env, starts = build(task, ensemble_size=ensemble_size)
+    # a fitted normaliser, so that folding it into the layers is exercised
+    obs, act = starts["observation"], starts["action"]
+    env.world_model.fit_normalizer(obs, act, starts["next", "observation"])
     safe_env = TransformedEnv(env, ConstraintDistance(make_constraint(task)))
     safe_env.append_transform(PotentialFieldReward(coef=1e-3, mode="add", weight=0.5))
     transforms = list(safe_env.transform)
@@ -176,8 +179,10 @@ def test_imagine_transitions_equals_env_step(task, ensemble_size, per_step):
         steps.append(state.select(*keys).clone())
         state = state["next"]
     reference = torch.stack(steps, 1)
+    # the hook rolls the model with its normalisers folded into the layers
+    # (DynamicsModel.predict_sequence): equal to env.step's predict up to float rounding
     for key in keys:
-        torch.testing.assert_close(out[key], reference[key], rtol=0, atol=0, msg=str(key))
+        torch.testing.assert_close(out[key], reference[key], rtol=1e-5, atol=1e-5, msg=str(key))
     real.close()
 
 

@@ -23,6 +23,9 @@ START = (0.0, 0.0)
 GOAL = (2.0, 0.0)
 #: a wall across the straight path from START to GOAL
 WALL = BoxObstacle(center=[1.0, 0.0], half_extents=[0.1, 0.5])
+#: a wider wall: getting round it takes a detour of more than a metre sideways, which
+#: white-noise action sequences rarely make within a horizon (they average out)
+WIDE_WALL = BoxObstacle(center=[1.0, 0.0], half_extents=[0.1, 1.2])
 
 
 def point_mass_step(observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
@@ -43,10 +46,11 @@ def point_mass_termination(td: TensorDictBase) -> torch.Tensor:
 
 
 class PointMassEnv(EnvBase):
-    """The real task: start at START with small noise, goal at GOAL, never terminates."""
+    """The real task: start at START with small noise, goal at ``goal``, never terminates."""
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, goal=GOAL):
         super().__init__(batch_size=torch.Size([]))
+        self.goal = torch.tensor(goal)
         self.observation_spec = Composite(
             observation=Unbounded((4,)), goal=Unbounded((2,)), shape=()
         )
@@ -60,7 +64,7 @@ class PointMassEnv(EnvBase):
         return TensorDict(
             {
                 "observation": obs,
-                "goal": torch.tensor(GOAL),
+                "goal": self.goal.clone(),
                 "done": torch.zeros(1, dtype=bool),
                 "terminated": torch.zeros(1, dtype=bool),
             },

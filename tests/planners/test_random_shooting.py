@@ -18,7 +18,9 @@ from torchrl.envs import Transform, TransformedEnv
 from torchrl_safe.envs import LearnedModelEnv, make_constraint, make_env
 from torchrl_safe.models import DynamicsModel
 from torchrl_safe.planners import (
+    SAMPLING_DISTRIBUTIONS,
     RandomShootingPlanner,
+    colored_noise,
     imagine,
     imagine_transitions,
     mask_after_done,
@@ -136,16 +138,30 @@ def test_same_seed_same_plan_other_seed_other_plan():
     assert torch.equal(a, b) and not torch.equal(a, c)
 
 
-def test_plan_is_the_best_of_the_imagined_candidates():
+def sample_like_the_planner(spec, sampling, n, k):
+    """The planner's candidate sequences, drawn again from the definition of ``sampling``."""
+    if sampling == "uniform":
+        return spec.rand(torch.Size([n, k]))
+    centre, width = (spec.space.low + spec.space.high) / 2, spec.space.high - spec.space.low
+    if sampling == "gaussian":  # CEMPlanner's first iteration: mean 0, std 1 on [-1, 1]
+        noise = torch.randn(n, k, *spec.shape)
+    else:
+        noise = colored_noise((n, *spec.shape), k, 2.0).movedim(-1, 1)
+    return spec.project(centre + 0.5 * width * noise)
+
+
+@pytest.mark.parametrize("sampling", SAMPLING_DISTRIBUTIONS)
+def test_plan_is_the_best_of_the_imagined_candidates(sampling):
     # the chosen plan's predicted return equals the best return of the same sampled sequences
     # stepped through env.step (the full TorchRL step machinery)
     real, env = reacher_model_env()
     td = real.reset()
-    planner = RandomShootingPlanner(env, planning_horizon=6, num_candidates=50)
+    planner = RandomShootingPlanner(env, planning_horizon=6, num_candidates=50, sampling=sampling)
     torch.manual_seed(0)
     plan = planner(td.clone())["plan"]
     torch.manual_seed(0)
-    sequences = env.action_spec.rand(torch.Size([50, 6]))
+    sequences = sample_like_the_planner(env.action_spec, sampling, 50, 6)
+    assert env.action_spec.is_in(sequences)
     start = td.select("observation", "goal").expand(50).clone()
     returns = torch.zeros(50)
     state = env.reset(start.clone())
@@ -153,7 +169,7 @@ def test_plan_is_the_best_of_the_imagined_candidates():
         state = env.step(state.set("action", sequences[:, t]))
         returns += state["next", "reward"].squeeze(-1)
         state = state["next"]
-    torch.testing.assert_close(plan["return"], returns.max())
+    torch.testing.assert_close(plan["return"], returns.max(), rtol=1e-5, atol=1e-5)
     assert torch.equal(plan["actions"], sequences[returns.argmax()])
 
 
@@ -182,18 +198,22 @@ def test_batched_imagination_equals_env_step(as_function):
     imagined = imagine(env, start, 5, given)
     assert (start == before).all() and "action" not in start.keys()  # inputs untouched
     rewards, dones, distances, observations = env_step_reference(env, start, actions)
-    assert torch.equal(imagined.rewards, rewards)
+    # the batched path folds the model's normalisers into its layers: float rounding only
+    close = {"rtol": 1e-5, "atol": 1e-5}
+    torch.testing.assert_close(imagined.rewards, rewards, **close)
     assert torch.equal(imagined.dones, dones)
-    assert torch.equal(imagined.distances, distances)
-    assert torch.equal(imagined.observations, observations)
+    torch.testing.assert_close(imagined.distances, distances, **close)
+    torch.testing.assert_close(imagined.observations, observations, **close)
     assert torch.equal(imagined.actions, actions)
 
 
 def test_reward_key_is_a_key_of_the_step_output_as_in_cem():
     real, env = reacher_model_env()
     td = real.reset()
-    by_field = RandomShootingPlanner(env, 4, 40)
-    by_task = RandomShootingPlanner(env, 4, 40, reward_key=("next", "task_reward"))
+    by_field = RandomShootingPlanner(env, 4, 40, sampling="uniform")
+    by_task = RandomShootingPlanner(
+        env, 4, 40, sampling="uniform", reward_key=("next", "task_reward")
+    )
     torch.manual_seed(0)
     field_plan = by_field.plan(td)
     torch.manual_seed(0)
@@ -284,7 +304,8 @@ def test_step_by_step_fallback_agrees_with_the_batched_path(extra):
     slow = imagine(stepped, start, 4, lambda t, _: actions[:, t])
     assert (start == before).all() and "action" not in start.keys()
     for name in ("rewards", "dones", "distances", "observations", "actions"):
-        assert torch.equal(getattr(fast, name), getattr(slow, name)), name
+        # float rounding apart (the batched path folds the normalisers into the layers)
+        torch.testing.assert_close(getattr(fast, name), getattr(slow, name), rtol=1e-5, atol=1e-5)
     assert slow.transitions.batch_size == fast.transitions.batch_size == (6, 4)
 
 

@@ -377,6 +377,27 @@ class TestPotentialFieldReward:
         out = PotentialFieldReward(0.1, mode="add")._step(root, next_td)
         assert out["reward"].dtype == out["safety_reward"].dtype == torch.float64
 
+    def test_changed_coef_and_dtypes_after_use(self):
+        # the field's coefficient is cached as a 0-d tensor per dtype: a changed coef and a
+        # float64 reward after a float32 one must both be honoured
+        t = PotentialFieldReward(0.1)
+        root, next_td = transition((3,))
+        t._step(root, next_td.clone())
+        t.coef = 0.5
+        out = t._step(root, next_td.clone())
+        torch.testing.assert_close(
+            out["safety_reward"].squeeze(-1), expected_field(next_td["constraint_distance"], 0.5)
+        )
+        double = next_td.clone()
+        double["reward"] = double["reward"].double()
+        double["constraint_distance"] = double["constraint_distance"].double()
+        out = t._step(root, double)
+        assert out["safety_reward"].dtype == torch.float64
+        assert torch.equal(
+            out["safety_reward"].squeeze(-1),
+            -0.5 * double["constraint_distance"].clamp_min(1e-3) ** -2.0,
+        )
+
     def test_clone_rebind_to_state_dict_pickle(self):
         env = TransformedEnv(make_point_mass((2,)), pipeline(mode="add"))
         t = env.transform[1]

@@ -440,6 +440,23 @@ class TestViolationCounter:
         )
         torch.testing.assert_close(out["total_violations"], torch.ones(3, dtype=torch.int64))
 
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64, torch.int64])
+    def test_changed_threshold_after_use(self, dtype):
+        # the threshold is cached as a 0-d tensor of the input's dtype: a changed threshold
+        # must be honoured, and an integer cost compared with the float threshold as it is
+        counter = ViolationCounter.from_cost("cost", threshold=0.0)
+        cost = torch.tensor([0, 1, 2, 3]).to(dtype)
+        step = lambda: counter._step(  # noqa: E731
+            TensorDict({}, [4]), TensorDict({"cost": cost}, [4])
+        )["violation"]
+        assert step().tolist() == [False, True, True, True]
+        counter.threshold = 1.5
+        assert step().tolist() == [False, False, True, True]
+        distance = ViolationCounter(threshold=0.5)
+        td = TensorDict({"constraint_distance": torch.tensor([0.25, 0.5, 0.75]).to(dtype)}, [3])
+        flags = distance._step(TensorDict({}, [3]), td)["violation"].tolist()
+        assert flags == ([True, True, True] if dtype == torch.int64 else [True, True, False])
+
     def test_bad_input(self):
         with pytest.raises(KeyError, match=r"ViolationCounter.*\('safety', 'distance'\)"):
             ViolationCounter(in_key=NESTED)._step(TensorDict(), TensorDict({"x": torch.zeros(())}))

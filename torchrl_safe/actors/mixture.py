@@ -230,7 +230,15 @@ class MixtureActor(TensorDictModuleBase):
         return self.mode == "argmax" or exploration_type() in _DETERMINISTIC_TYPES
 
     def _actions_all(self, tensordict: TensorDictBase, choice: torch.Tensor) -> torch.Tensor:
-        actions = torch.stack([self._action_of(p, tensordict) for p in self.policies])
+        actions = [self._action_of(p, tensordict) for p in self.policies]
+        first = actions[0]
+        if choice.ndim == 0 and all(
+            a.shape == first.shape and a.dtype == first.dtype for a in actions
+        ):
+            # one state (deployment): pick the chosen tensor, no stack and gather (the
+            # check keeps stack's error on mismatched actions and its dtype promotion)
+            return actions[int(choice)]
+        actions = torch.stack(actions)
         # gather needs the index broadcast over the action's trailing dims
         trailing = actions.shape[1 + choice.ndim :]
         index = choice.reshape(1, *choice.shape, *([1] * len(trailing))).expand(
@@ -239,6 +247,10 @@ class MixtureActor(TensorDictModuleBase):
         return actions.gather(0, index).squeeze(0)
 
     def _actions_chosen(self, tensordict: TensorDictBase, choice: torch.Tensor) -> torch.Tensor:
+        if choice.numel() == 1:
+            # one state: only the chosen sub-policy runs, on the state as it is (no flattening
+            # and indexing, whose tensordict machinery costs more than a small network)
+            return self._action_of(self.policies[int(choice)], tensordict)
         batch = tensordict.batch_size
         flat_td = tensordict.reshape(-1)
         flat_choice = choice.reshape(-1)
@@ -255,13 +267,13 @@ class MixtureActor(TensorDictModuleBase):
 
     def _action_of(self, policy: TensorDictModuleBase, tensordict: TensorDictBase):
         # Each sub-policy writes into its own shallow copy: their other outputs must not clash.
-        out = policy(tensordict.copy())
-        if self.action_key not in out.keys(include_nested=True):
+        action = policy(tensordict.copy()).get(self.action_key, None)
+        if action is None:
             raise KeyError(
                 f"{type(self).__name__}: a sub-policy ({type(policy).__name__}) did not write "
                 f"{self.action_key!r}."
             )
-        return out.get(self.action_key)
+        return action
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Writes the choice entries and the chosen sub-policy's action into ``tensordict``."""

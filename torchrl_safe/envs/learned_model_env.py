@@ -280,9 +280,13 @@ class LearnedModelEnv(ModelBasedEnvBase):
     ) -> TensorDictBase:
         """``k`` imagined steps from ``start``, as one transition tensordict ``[*B, k]``.
 
-        The public batched-imagination hook (:class:`BatchedImagination`). The model is
-        stepped ``k`` times; then the task's reward and termination (:meth:`task_outputs`) run
-        once on all ``B x k`` transitions. The result holds, like a rollout of
+        The public batched-imagination hook (:class:`BatchedImagination`). The model rolls
+        the ``k`` steps in one call of its ``predict_sequence`` where it has one
+        (:meth:`~torchrl_safe.models.DynamicsModel.predict_sequence`: the normalisers folded
+        into the layers, the action term of all ``B x k`` actions in one product; equal to
+        stepping to float rounding), else is stepped with ``predict`` ``k`` times; then the
+        task's reward and termination (:meth:`task_outputs`) run once on all ``B x k``
+        transitions. The result holds, like a rollout of
         :meth:`~torchrl.envs.EnvBase.step` calls stacked along a last batch dim, the
         observation, context keys, ensemble member and action at the root and the predicted
         observation, the carried entries, ``reward``, ``terminated``, ``done`` (and
@@ -347,10 +351,9 @@ class LearnedModelEnv(ModelBasedEnvBase):
             carried.append(self.member_key)
         state = start.select(obs_key, *carried)
         if isinstance(actions, torch.Tensor):
-            observations, taken = self._model_steps(state, actions, horizon)
+            obs, taken = self._model_steps(state, actions, horizon)  # [*B, k + 1, obs]
         else:
-            observations, taken = self._policy_steps(state, actions, horizon, carried)
-        obs = torch.stack(observations, dim=dim)  # [*B, k + 1, obs]
+            obs, taken = self._policy_steps(state, actions, horizon, carried)
         steps = torch.Size([*batch, horizon])
         # the context is constant in time: expanded views, no copies
         context = {
@@ -360,7 +363,7 @@ class LearnedModelEnv(ModelBasedEnvBase):
         transitions = TensorDict(
             {
                 obs_key: obs.narrow(dim, 0, horizon),
-                self.action_key: torch.stack(taken, dim),
+                self.action_key: taken,
                 **context,
             },
             steps,
@@ -370,22 +373,50 @@ class LearnedModelEnv(ModelBasedEnvBase):
         )
         return self.task_outputs(transitions)
 
+    def _sequence_fn(self):
+        """The model's batched rollout (``predict_sequence``, as :class:`DynamicsModel` offers),
+        or ``None`` for a model that only steps (then :meth:`predict_tensors`, ``k`` times)."""
+        fn = getattr(self.world_model, "predict_sequence", None)
+        return fn if callable(fn) else None
+
+    def _member_of(self, state):
+        return state.get(self.member_key, None) if self.uses_members else None
+
     def _model_steps(self, state, sequences, horizon):
         # precomputed sequences: the model alone, on tensors
         obs = state.get(self.observation_key)
-        member = state.get(self.member_key, None) if self.uses_members else None
+        member = self._member_of(state)
         dim = state.batch_dims
+        rollout = self._sequence_fn()
+        if rollout is not None:
+            # one call: normalisers folded, the action term of all B x k actions at once
+            predicted = rollout(obs, sequences, member)  # [*B, k, obs]
+            return torch.cat([obs.unsqueeze(dim), predicted], dim), sequences
         observations, taken = [obs], []
         for t in range(horizon):
             action = sequences.select(dim, t)
             obs = self.predict_tensors(obs, action, member)
             observations.append(obs)
             taken.append(action)
-        return observations, taken
+        return torch.stack(observations, dim), torch.stack(taken, dim)
 
     def _policy_steps(self, state, action_fn, horizon, carried):
         # actions from a function of the state (a policy): one small tensordict per step
         obs_key = self.observation_key
+        rollout = self._sequence_fn()
+        dim = state.batch_dims
+        if rollout is not None:
+            taken = []
+
+            def actions(t, obs):
+                current = state.select(*carried).set(obs_key, obs)
+                action = action_fn(t, current)
+                taken.append(action)
+                return action
+
+            obs = state.get(obs_key)
+            predicted = rollout(obs, actions, self._member_of(state), horizon=horizon)
+            return torch.cat([obs.unsqueeze(dim), predicted], dim), torch.stack(taken, dim)
         observations, taken = [state.get(obs_key)], []
         for t in range(horizon):
             action = action_fn(t, state)
@@ -394,7 +425,7 @@ class LearnedModelEnv(ModelBasedEnvBase):
             next_obs = self.predict_next(state)
             state = state.select(*carried).set(obs_key, next_obs)
             observations.append(next_obs)
-        return observations, taken
+        return torch.stack(observations, dim), torch.stack(taken, dim)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size

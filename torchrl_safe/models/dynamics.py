@@ -518,6 +518,220 @@ class DynamicsModel(TensorDictModuleBase):
         log_var[order] = log_var_p[member, slot]
         return mean, log_var
 
+    # ------------------------------------------------------------------ inference fast path
+    def inference_layers(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        r"""The layers' ``(weight [E, in, out], bias [E, 1, out])`` with the normalisers folded in.
+
+        The input scaling moves into the first layer,
+        :math:`W_1' = \operatorname{diag}(1/\sigma_{in}) W_1`, and the output's
+        :math:`\mu_\Delta + \sigma_\Delta \odot (\cdot)` into the last layer's mean columns
+        (the log-variance columns are dropped: they do not enter the predicted mean). The
+        network with these layers, on the centred inputs :math:`[s, a] - \mu_{in}`, gives
+        :math:`\hat s' - s` directly. The centring stays out of the weights on purpose:
+        folded into the bias, :math:`b_1 - (\mu_{in}/\sigma_{in}) W_1` would cancel against
+        the input term and lose digits wherever :math:`|\mu| \gg \sigma`; a rollout instead
+        runs in centred coordinates (:meth:`predict_sequence`), since :math:`s' - \mu_s =
+        (s - \mu_s) + \Delta`. Computed from the current weights and buffers at every call
+        (a few elementwise operations on the weights), so it cannot go stale after training
+        or :meth:`fit_normalizer`; differentiable.
+
+        Examples:
+            >>> m = DynamicsModel(3, 1, hidden_sizes=(8,))
+            >>> _ = m.fit_normalizer(torch.randn(50, 3), torch.randn(50, 1), torch.randn(50, 3))
+            >>> (w1, b1), (w2, b2) = m.inference_layers()
+            >>> s, a = torch.randn(4, 3), torch.randn(4, 1)
+            >>> x = torch.cat([s, a], -1) - m.input_mean
+            >>> delta = torch.relu(x @ w1[0] + b1[0]) @ w2[0] + b2[0]
+            >>> torch.allclose(s + delta, m.predict(s, a)[0], atol=1e-5)
+            True
+        """
+        layers = [(layer.weight, layer.bias) for layer in self.layers]
+        weight, bias = layers[0]
+        layers[0] = (weight / self.input_std.unsqueeze(-1), bias)
+        weight, bias = layers[-1]
+        d = self.observation_dim
+        layers[-1] = (
+            weight[..., :d] * self.delta_std,
+            bias[..., :d] * self.delta_std + self.delta_mean,
+        )
+        return layers
+
+    def predict_sequence(
+        self,
+        observation: torch.Tensor,
+        actions: torch.Tensor | Callable[[int, torch.Tensor], torch.Tensor],
+        member: torch.Tensor | None = None,
+        *,
+        horizon: int | None = None,
+    ) -> torch.Tensor:
+        r"""Rolls the model ``k`` steps from ``observation``: next observations ``[*B, k, obs]``.
+
+        The same values (up to float rounding, ~1e-6) as ``k`` calls of :meth:`predict` with
+        ``member_mode="index"`` (``member`` given) or ``"mean"`` (``member=None``), each fed
+        the previous prediction, at a fraction of their cost: the normalisers are folded into
+        the first and last layers once (:meth:`inference_layers`); the first layer's action
+        term is one matrix product for all ``B x k`` actions when ``actions`` is a tensor; an
+        ensemble's rows are grouped by member once for the whole rollout, not per step. A
+        model that samples its predictions (``sample=True``) is stepped with :meth:`predict`.
+
+        Args:
+            observation (Tensor): the start observations ``[*B, observation_dim]``.
+            actions (Tensor or callable): ``[*B, k, action_dim]``, or ``(t, observation) ->
+                action [*B, action_dim]`` called with the predicted observation of step ``t``.
+            member (Tensor, optional): the ensemble member of each trajectory, ``[*B]``;
+                ``None`` averages the members' predictions.
+
+        Keyword Args:
+            horizon (int): ``k``; required with a callable.
+
+        Examples:
+            >>> m = DynamicsModel(3, 2, hidden_sizes=(16,), ensemble_size=2)
+            >>> s, a = torch.randn(5, 3), torch.randn(5, 4, 2)
+            >>> out = m.predict_sequence(s, a, member=torch.tensor([0, 1, 1, 0, 1]))
+            >>> out.shape
+            torch.Size([5, 4, 3])
+            >>> step = m.predict(s, a[:, 0], member=torch.tensor([0, 1, 1, 0, 1]),
+            ...                  member_mode="index")[0]
+            >>> torch.allclose(out[:, 0], step, atol=1e-5)
+            True
+        """
+        obs = self._check_tensor("observation", observation, self.observation_dim)
+        batch = obs.shape[:-1]
+        if isinstance(actions, torch.Tensor):
+            act = self._check_tensor("actions", actions, self.action_dim)
+            self._check_inputs(obs, act.select(-2, 0))  # dtypes
+            if act.shape[: len(batch)] != batch or act.dim() != obs.dim() + 1:
+                raise ValueError(
+                    f"actions must have the shape [*B, k, {self.action_dim}] with B = "
+                    f"{list(batch)}, got {list(act.shape)}."
+                )
+            horizon = act.shape[-2]
+        elif not callable(actions):
+            raise TypeError(
+                "actions must be a tensor [*B, k, action_dim] or a callable (t, observation) "
+                f"-> action; got {type(actions).__name__}."
+            )
+        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+            raise ValueError(f"horizon must be an int >= 1, got {horizon!r}.")
+        if member is not None:
+            idx = self._check_member(member, batch)
+        if self.sample:  # a fresh sample per step: nothing to fold
+            return self._predict_steps(obs, actions, member, horizon)
+        n, E, d = batch.numel(), self.ensemble_size, self.observation_dim
+        # centred coordinates (see inference_layers): s - mu_s, a - mu_a
+        obs_mean, act_mean = self.input_mean[:d], self.input_mean[d:]
+        centred = (obs - obs_mean).reshape(n, d)
+        if isinstance(actions, torch.Tensor):
+            inputs = (actions - act_mean).reshape(n, horizon, self.action_dim)
+        else:
+
+            def inputs(t, current):  # centred flat rows in and out, the caller's shapes between
+                a = actions(t, (current + obs_mean).reshape(obs.shape))
+                self._check_inputs(obs, a)
+                return (a - act_mean).reshape(n, self.action_dim)
+
+        if member is None or E == 1:
+            out = self._rollout_shared(centred, inputs, horizon)
+        else:
+            out = self._rollout_grouped(centred, inputs, horizon, idx)
+        return (out + obs_mean).reshape(*batch, horizon, d)
+
+    def _predict_steps(self, obs, actions, member, horizon) -> torch.Tensor:
+        # the reference path: predict, k times
+        mode = "index" if member is not None else "mean"
+        out = []
+        for t in range(horizon):
+            if isinstance(actions, torch.Tensor):
+                action = actions.select(-2, t)
+            else:
+                action = actions(t, obs)
+            obs = self.predict(obs, action, member=member, member_mode=mode)[0]
+            out.append(obs)
+        return torch.stack(out, -2)
+
+    def _hidden(self, h: torch.Tensor, layers, matmul) -> torch.Tensor:
+        # activation, then the layers between the first and the last
+        relu = isinstance(self.activation, nn.ReLU)
+        for weight, bias in layers:
+            h = h.relu_() if relu else self.activation(h)
+            h = matmul(bias, h, weight)
+        return h
+
+    def _rollout_shared(self, obs, actions, horizon) -> torch.Tensor:
+        """Every row through every member (their mean): ``[n, k, obs]``, centred inputs and
+        outputs."""
+        layers = self.inference_layers()
+        (w_in, b_in), rest = layers[0], layers[1:]
+        d, E = self.observation_dim, self.ensemble_size
+        w_obs, w_act = w_in[:, :d], w_in[:, d:]
+        if E == 1:  # plain matrices: one member needs no batched products
+            w_obs, w_act, b_in = w_obs[0], w_act[0], b_in[0]
+            rest = [(w[0], b[0]) for w, b in rest]
+            matmul = torch.addmm
+        else:
+            matmul = torch.baddbmm
+        if isinstance(actions, torch.Tensor):
+            # the action term of the first layer (its bias included) for all n x k actions
+            # in one product, laid out time-major so that each step reads a contiguous block
+            time_major = actions.transpose(0, 1)  # [k, n, a]
+            act_term = torch.matmul(time_major.unsqueeze(1) if E > 1 else time_major, w_act)
+            act_term = act_term + b_in  # [k, (E,) n, h]
+        out = []
+        for t in range(horizon):
+            if isinstance(actions, torch.Tensor):
+                term = act_term[t]
+            else:
+                a = actions(t, obs)
+                term = torch.matmul(a.unsqueeze(0) if E > 1 else a, w_act) + b_in
+            x = obs.unsqueeze(0).expand(E, -1, -1) if E > 1 else obs
+            h = matmul(term, x, w_obs)
+            delta = self._hidden(h, rest, matmul) if rest else h
+            if E > 1:
+                delta = delta.mean(0)
+            obs = obs + delta
+            out.append(obs)
+        return torch.stack(out, 1)
+
+    def _rollout_grouped(self, obs, actions, horizon, idx) -> torch.Tensor:
+        """Row ``i`` through member ``idx[i]`` only: ``[n, k, obs]``, centred inputs and outputs.
+
+        The rows are grouped by member (and padded to the largest group) once for the whole
+        rollout, as :meth:`_forward_selected` does per step.
+        """
+        layers = self.inference_layers()
+        (w_in, b_in), rest = layers[0], layers[1:]
+        d, E, n = self.observation_dim, self.ensemble_size, obs.shape[0]
+        w_obs, w_act = w_in[:, :d], w_in[:, d:]
+        counts = torch.bincount(idx, minlength=E)
+        rows = int(counts.max()) if n else 0
+        order = torch.argsort(idx, stable=True)
+        member = idx[order]
+        slot = torch.arange(n, device=obs.device) - (torch.cumsum(counts, 0) - counts)[member]
+        x = obs.new_zeros(E, rows, d)
+        x[member, slot] = obs[order]
+        if isinstance(actions, torch.Tensor):
+            padded = actions.new_zeros(E, rows, horizon, actions.shape[-1])
+            padded[member, slot] = actions[order]
+            act_term = torch.matmul(padded.permute(2, 0, 1, 3), w_act) + b_in  # [k, E, rows, h]
+        out = []
+        for t in range(horizon):
+            if isinstance(actions, torch.Tensor):
+                term = act_term[t]
+            else:
+                current = obs.new_empty(n, d)
+                current[order] = x[member, slot]
+                a = actions(t, current)
+                term = a.new_zeros(E, rows, a.shape[-1])
+                term[member, slot] = a[order]
+                term = torch.baddbmm(b_in, term, w_act)
+            h = torch.baddbmm(term, x, w_obs)
+            delta = self._hidden(h, rest, torch.baddbmm) if rest else h
+            x = x + delta
+            out.append(x)
+        result = obs.new_empty(n, horizon, d)
+        result[order] = torch.stack(out, 2)[member, slot]  # [E, rows, k, d] -> [n, k, d]
+        return result
+
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Reads :attr:`in_keys`, writes the prediction to :attr:`out_keys`.
 

@@ -17,7 +17,12 @@ from torchrl_safe.planners.imagination import (
     pointwise_model_env,
     rank_safe_first,
 )
-from torchrl_safe.planners.random_shooting import PLAN_ENTRIES, RandomShootingPlanner
+from torchrl_safe.planners.random_shooting import (
+    PLAN_ENTRIES,
+    SAMPLING_DISTRIBUTIONS,
+    RandomShootingPlanner,
+    colored_noise,
+)
 from torchrl_safe.planners.shield import FallbackPlanner, OpenLoopPlanner, PredictedSafety
 
 __all__ = [
@@ -27,6 +32,8 @@ __all__ = [
     "FallbackPlanner",
     "PredictedSafety",
     "PLAN_ENTRIES",
+    "SAMPLING_DISTRIBUTIONS",
+    "colored_noise",
     "rank_safe_first",
     "best_candidate",
     "NonFinitePlanError",

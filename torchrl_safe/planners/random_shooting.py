@@ -10,13 +10,66 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules.planners import MPCPlannerBase
 
-from torchrl_safe._utils import check_int
-from torchrl_safe.planners.imagination import Imagined, best_candidate, imagine
+from torchrl_safe._utils import check_choice, check_int
+from torchrl_safe.planners.imagination import (
+    Imagined,
+    best_candidate,
+    imagine,
+    rank_safe_first,
+)
 
-__all__ = ["RandomShootingPlanner", "expand_candidates", "PLAN_ENTRIES"]
+__all__ = [
+    "RandomShootingPlanner",
+    "expand_candidates",
+    "PLAN_ENTRIES",
+    "SAMPLING_DISTRIBUTIONS",
+    "colored_noise",
+]
 
 #: the entries a planner writes under its ``plan_key`` (the package's data contract).
 PLAN_ENTRIES = ("actions", "return", "min_distance", "observations")
+
+#: how :class:`RandomShootingPlanner` draws its candidate action sequences.
+SAMPLING_DISTRIBUTIONS = ("uniform", "gaussian", "colored")
+
+
+def colored_noise(shape: torch.Size | tuple, horizon: int, beta: float) -> torch.Tensor:
+    """Standard-normal noise ``[*shape, horizon]`` whose power spectrum along the last dim is
+    :math:`\\propto f^{-\\beta}` (temporally correlated for ``beta > 0``).
+
+    The power-law ("colored") noise of iCEM (Pinneri et al., 2020): ``beta=0`` is white noise,
+    ``beta=2`` is close to a random walk, so that consecutive actions of a sequence are
+    correlated and the sequence does not average out over the horizon. Each entry has mean 0
+    and variance 1 exactly (the spectrum is rescaled by its variance); frequencies below
+    ``1 / horizon`` are raised to it. Drawn with the global torch generator (``torch.randn``),
+    so ``torch.manual_seed`` makes it reproducible.
+
+    Examples:
+        >>> _ = torch.manual_seed(0)
+        >>> x = colored_noise((20000,), 10, beta=2.0)
+        >>> x.shape, round(float(x.std()), 1)
+        (torch.Size([20000, 10]), 1.0)
+        >>> # neighbouring steps are strongly correlated, unlike white noise
+        >>> bool(torch.corrcoef(x[:, :2].T)[0, 1] > 0.5)
+        True
+    """
+    freqs = torch.fft.rfftfreq(horizon)
+    freqs[0] = 1.0 / horizon  # the lowest frequency stands in for the constant term
+    amplitude = freqs.pow(-beta / 2.0)
+    real = torch.randn(*shape, freqs.numel()) * amplitude
+    imag = torch.randn(*shape, freqs.numel()) * amplitude
+    # the constant term (and, for an even horizon, the Nyquist term) of a real signal is real
+    imag[..., 0] = 0.0
+    paired = amplitude[1:]
+    if horizon % 2 == 0:
+        imag[..., -1] = 0.0
+        paired, nyquist = amplitude[1:-1], amplitude[-1:]
+    else:
+        nyquist = amplitude[:0]
+    # variance of each entry of irfft: (a_0^2 + 4 sum of the paired a_j^2 + a_nyq^2) / k^2
+    variance = (amplitude[0] ** 2 + 4 * paired.pow(2).sum() + nyquist.pow(2).sum()) / horizon**2
+    noise = torch.fft.irfft(torch.complex(real, imag), n=horizon)
+    return noise / variance.sqrt()
 
 
 def expand_candidates(
@@ -119,7 +172,7 @@ class RandomShootingPlanner(MPCPlannerBase):
     """Random-shooting model-predictive control: the best of N sampled action sequences.
 
     From the current state :math:`s_t`, ``num_candidates`` sequences of ``planning_horizon``
-    actions are sampled (uniformly in the action spec, or from a proposal policy plus
+    actions are sampled (from the ``sampling`` distribution, or from a proposal policy plus
     Gaussian noise), rolled through the model env, and ranked by their predicted return
 
     .. math::
@@ -151,6 +204,20 @@ class RandomShootingPlanner(MPCPlannerBase):
     the task's reward and termination and every transform on the env run as in ``env.step``
     (see :func:`~torchrl_safe.planners.imagine_transitions`).
 
+    Sampling. ``sampling`` sets the distribution of the sampled sequences, all in the
+    action spec's box ``[low, high]`` with centre :math:`c` and width :math:`w = high - low`:
+
+    * ``"uniform"``: every action uniform in the box, independently (the classic random
+      shooting; over a long horizon such sequences average out to small net motion).
+    * ``"gaussian"``: :math:`\\operatorname{clamp}(c + \\sigma w \\, \\epsilon)`,
+      :math:`\\epsilon` standard normal and independent in time, :math:`\\sigma` =
+      ``sampling_std``; with the defaults this is the first iteration of TorchRL's
+      ``CEMPlanner`` (mean 0, std 1 on ``[-1, 1]``).
+    * ``"colored"`` (default): the same with :math:`\\epsilon` power-law noise correlated
+      along the horizon, spectrum :math:`\\propto f^{-\\beta}`, ``beta`` = ``noise_beta``
+      (:func:`colored_noise`, as in iCEM, Pinneri et al. 2020). Correlated sequences keep
+      pushing in one direction long enough to get round an obstacle.
+
     Args:
         env (EnvBase): a batch-unlocked env to plan in, usually a transformed
             :class:`~torchrl_safe.envs.LearnedModelEnv`.
@@ -158,14 +225,29 @@ class RandomShootingPlanner(MPCPlannerBase):
         num_candidates (int): ``N``, sequences per planning call.
 
     Keyword Args:
+        sampling (str): the distribution of the sampled sequences, one of
+            :data:`SAMPLING_DISTRIBUTIONS` (see above). Default ``"colored"``.
+        sampling_std (float): ``"gaussian"`` and ``"colored"``: the standard deviation as a
+            fraction of the action range ``high - low``. Default 0.5 (std 1 on ``[-1, 1]``).
+        noise_beta (float): ``"colored"``: the exponent :math:`\beta >= 0` of the noise
+            spectrum. Default 2.
         proposal (TensorDictModuleBase): a policy whose actions (on the imagined states, plus
             noise) form the candidate sequences instead of uniform samples.
         proposal_noise (float): standard deviation of the Gaussian noise added to the
             proposal's actions, in action units. Default 0.3.
         proposal_fraction (float): the share of the candidates drawn from the proposal; the
-            others are uniform sequences. Default 1.
+            others are sampled sequences (``sampling``). Default 1.
         ensemble_members (int): members to roll every candidate through. Default 1.
         pessimistic (bool): rank by the worst member (see above). Default ``False``.
+        num_elites (int): with ``m > 1``, the plan is the mean of the ``m`` best sequences
+            (ranked as above), imagined once more and taken where it is finite and, with a
+            ``safety_margin``, predicted safe; elsewhere the best sequence. Default 1 (the
+            best sequence). See "Elite mean" below.
+        action_penalty (float): :math:`\\lambda \\ge 0`; each candidate's return is lowered by
+            :math:`\\lambda \\sum_t \\lVert a_t \\rVert^2`: a tie-break towards small actions
+            where the reward hardly tells plans apart (a potential field far from every
+            constraint), so that the plan there is "do little" (for a car: brake) instead of
+            a random one. Default 0.
         action_key (NestedKey): the env's action. Default ``"action"``.
         reward_key (NestedKey): the reward's key in the imagined transitions (the env's step
             output), as in TorchRL's ``CEMPlanner``. Default ``("next", "reward")``.
@@ -178,6 +260,16 @@ class RandomShootingPlanner(MPCPlannerBase):
             each group): a predicted-unsafe plan is chosen only when no plan is predicted
             safe. Default ``None`` (rank by return alone).
         plan_key (NestedKey): where the plan's entries are written. Default ``"plan"``.
+
+    Elite mean. The best of N random sequences is a noisy choice: where many plans score
+    about the same (far from every constraint, the potential field is nearly flat), which one
+    wins is chance, so the first action changes from one call to the next even for the same
+    state. As the labels of an imitation learner (Step II's DAgger) such picks average out to
+    a poor policy. The mean of the ``num_elites`` best sequences (CEM's mean after one
+    iteration, without refitting) varies far less and still follows the landscape where it
+    is steep. It is itself rolled through the model and used only where its own prediction
+    is finite and (with ``safety_margin``) safe, so averaging two safe plans that pass an
+    obstacle on either side never yields a plan through it.
 
     Non-finite predictions: a candidate whose imagined trajectory holds a NaN or infinite
     predicted observation (any entry, any step), return or smallest distance (``+inf``, no
@@ -213,11 +305,16 @@ class RandomShootingPlanner(MPCPlannerBase):
         planning_horizon: int,
         num_candidates: int,
         *,
+        sampling: str = "colored",
+        sampling_std: float = 0.5,
+        noise_beta: float = 2.0,
         proposal: TensorDictModuleBase | None = None,
         proposal_noise: float = 0.3,
         proposal_fraction: float = 1.0,
         ensemble_members: int = 1,
         pessimistic: bool = False,
+        num_elites: int = 1,
+        action_penalty: float = 0.0,
         action_key: NestedKey = "action",
         reward_key: NestedKey = ("next", "reward"),
         done_key: NestedKey = ("next", "done"),
@@ -229,6 +326,15 @@ class RandomShootingPlanner(MPCPlannerBase):
         self.planning_horizon = check_int("planning_horizon", planning_horizon, minimum=1)
         self.num_candidates = check_int("num_candidates", num_candidates, minimum=1)
         self.ensemble_members = check_int("ensemble_members", ensemble_members, minimum=1)
+        self.sampling = check_choice("sampling", sampling, SAMPLING_DISTRIBUTIONS, owner=self)
+        if not (isinstance(sampling_std, (int, float)) and sampling_std > 0):
+            raise ValueError(f"sampling_std must be a float > 0, got {sampling_std!r}.")
+        self.sampling_std = float(sampling_std)
+        if not (isinstance(noise_beta, (int, float)) and noise_beta >= 0):
+            raise ValueError(f"noise_beta must be a float >= 0, got {noise_beta!r}.")
+        self.noise_beta = float(noise_beta)
+        if self.sampling != "uniform":
+            self._box = self._action_box()
         if not proposal_noise >= 0:
             raise ValueError(f"proposal_noise must be >= 0, got {proposal_noise!r}.")
         self.proposal = proposal
@@ -237,6 +343,14 @@ class RandomShootingPlanner(MPCPlannerBase):
             raise ValueError(f"proposal_fraction must lie in (0, 1], got {proposal_fraction!r}.")
         self.proposal_fraction = float(proposal_fraction)
         self.pessimistic = bool(pessimistic)
+        self.num_elites = check_int("num_elites", num_elites, minimum=1)
+        if not (isinstance(action_penalty, (int, float)) and action_penalty >= 0):
+            raise ValueError(f"action_penalty must be a float >= 0, got {action_penalty!r}.")
+        self.action_penalty = float(action_penalty)
+        if self.num_elites > self.num_candidates:
+            raise ValueError(
+                f"num_elites must be <= num_candidates ({self.num_candidates}), got {num_elites}."
+            )
         set_rollout_keys(
             self,
             action_key=action_key,
@@ -249,9 +363,34 @@ class RandomShootingPlanner(MPCPlannerBase):
         self.out_keys = [*self.out_keys, *plan_out_keys(plan_key, PLAN_ENTRIES)]
 
     # -- candidate actions ------------------------------------------------------------------
+    def _action_box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The action spec's centre and width (refusing a spec without finite bounds)."""
+        space = getattr(self.action_spec, "space", None)
+        low, high = getattr(space, "low", None), getattr(space, "high", None)
+        if low is None or high is None or not bool(torch.isfinite(high - low).all()):
+            raise ValueError(
+                f"sampling={self.sampling!r} needs a bounded action spec (finite low and "
+                f"high) to centre and scale its samples; got {type(self.action_spec).__name__}."
+                " Use sampling='uniform' for this spec."
+            )
+        return (low + high) / 2, high - low
+
     def _sample_actions(self, batch: torch.Size) -> torch.Tensor:
-        shape = (*batch, self.num_candidates, self.planning_horizon)
-        return self.action_spec.rand(torch.Size(shape))
+        """``[*B, N, k, *A]`` sequences from the ``sampling`` distribution, in the spec."""
+        shape = torch.Size((*batch, self.num_candidates, self.planning_horizon))
+        if self.sampling == "uniform":
+            return self.action_spec.rand(shape)
+        action_shape = self.action_spec.shape
+        if self.sampling == "gaussian":
+            noise = torch.randn(*shape, *action_shape)
+        else:  # correlated along the horizon: draw it last, then move it into place
+            noise = colored_noise(
+                (*shape[:-1], *action_shape), self.planning_horizon, self.noise_beta
+            )
+            noise = noise.movedim(-1, len(batch) + 1)
+        centre, width = self._box
+        noise = noise.to(device=centre.device, dtype=centre.dtype)
+        return self.action_spec.project(centre + self.sampling_std * width * noise)
 
     def _proposal_action(self, td: TensorDictBase) -> torch.Tensor:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -272,7 +411,7 @@ class RandomShootingPlanner(MPCPlannerBase):
 
             action_fn = sequences
         else:
-            # the first candidates follow the proposal, the others are uniform sequences, so
+            # the first candidates follow the proposal, the others are sampled sequences, so
             # that the search is not confined to the neighbourhood of one policy
             n_uniform = n - max(1, round(self.proposal_fraction * n))
             uniform = self._sample_actions(batch)[..., :n_uniform, :, :] if n_uniform else None
@@ -288,11 +427,15 @@ class RandomShootingPlanner(MPCPlannerBase):
 
         return imagine_with_keys(self, start, action_fn)
 
-    def _score(self, imagined: Imagined, batch: torch.Size):
+    def _score(self, imagined: Imagined, batch: torch.Size, n: int | None = None):
         """Per-candidate return, minimum distance, actions, observations and finiteness,
         members folded (a candidate is finite only if it is in every member)."""
-        n, members = self.num_candidates, self.ensemble_members
+        n = self.num_candidates if n is None else n
+        members = self.ensemble_members
         returns = imagined.returns()
+        if self.action_penalty:
+            effort = imagined.actions.pow(2).flatten(returns.dim()).sum(-1)
+            returns = returns - self.action_penalty * effort
         distance = imagined.min_distance()
         actions = imagined.actions
         observations = imagined.observations
@@ -319,7 +462,36 @@ class RandomShootingPlanner(MPCPlannerBase):
             best = best_candidate(
                 returns, distance, self.safety_margin, finite, owner=type(self).__name__
             )
+            if self.num_elites > 1:
+                # the elite mean joins the candidates as index N; `best` points at it where used
+                best, mean = self._elite_mean(tensordict, best, returns, distance, actions, finite)
+                returns, distance, actions, observations = (
+                    None if a is None else torch.cat([a, b], len(batch))
+                    for a, b in zip((returns, distance, actions, observations), mean, strict=True)
+                )
             return pack_plan(best, returns, distance, actions, observations, batch)
+
+    def _elite_mean(self, tensordict, best, returns, distance, actions, finite):
+        """The candidate index to take (``N`` for the elite mean) and the mean's scores."""
+        batch = tensordict.batch_size
+        dim = len(batch)
+        scores = rank_safe_first(returns, distance, self.safety_margin, finite=finite)
+        top = scores.topk(self.num_elites, dim=-1).indices  # [*B, m]
+        index = top.reshape(*top.shape, *(1,) * (actions.dim() - dim - 1))
+        elites = actions.gather(dim, index.expand(*top.shape, *actions.shape[dim + 1 :]))
+        mean = self.action_spec.project(elites.mean(dim))  # [*B, k, *A]
+        members = self.ensemble_members
+        start = expand_candidates(self.env, tensordict, 1, members)
+        sequences = mean.unsqueeze(dim)
+        if members > 1:
+            sequences = sequences.repeat(*(1,) * dim, members, *(1,) * (mean.dim() - dim))
+        imagined = imagine_with_keys(self, start, sequences)
+        m_returns, m_distance, m_actions, m_obs, m_finite = self._score(imagined, batch, n=1)
+        usable = m_finite[..., 0]
+        if self.safety_margin is not None and m_distance is not None:
+            usable = usable & (m_distance[..., 0] > self.safety_margin)
+        chosen = torch.where(usable, torch.full_like(best, returns.shape[-1]), best)
+        return chosen, (m_returns, m_distance, m_actions, m_obs)
 
     def planning(self, td: TensorDictBase) -> torch.Tensor:
         """The first action of the best plan (``MPCPlannerBase``'s interface)."""

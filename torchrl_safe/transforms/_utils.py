@@ -53,14 +53,41 @@ def check_not_nan(
         # shape-only tensors (tracing, memory planning) have no values; integers cannot be NaN
         return
     if value.numel() == 1:
-        # one value (a single env): one host read is cheaper than two reductions
+        # one value (a single env): one host read is cheaper than any reduction
         bad = math.isnan(value.item())
     else:
-        # a NaN makes the sum NaN; only then is the (costlier) elementwise test needed,
-        # since +inf and -inf together also sum to NaN
-        bad = bool(torch.isnan(value.sum())) and bool(torch.isnan(value).any())
+        # a NaN makes the sum NaN: one reduction and one host read in the common case; only
+        # then is the elementwise test needed, since +inf and -inf together also sum to NaN
+        bad = math.isnan(value.sum().item()) and bool(torch.isnan(value).any())
     if bad:
         raise ValueError(f"{owner_name(owner)} found a NaN in {what}: {hint}; got {value}.")
+
+
+class ScalarTensors:
+    """0-d tensors of Python numbers, made once per (value, dtype, device).
+
+    ``x * 0.5`` and ``x <= 0.5`` wrap the Python number into a fresh tensor on every call,
+    which on the small tensors of a single env costs more than the operation itself; a
+    cached 0-d tensor of ``x``'s dtype skips that and gives the same result (same dtype, so
+    no extra rounding). Keyed by the value too, so that a changed attribute (a new
+    ``threshold``, say) is picked up.
+    """
+
+    def __init__(self):
+        self._cache: dict = {}
+
+    def get(self, value: float, like: torch.Tensor) -> torch.Tensor | float:
+        """``value`` as a 0-d tensor of ``like``'s dtype and device (floating ``like`` only;
+        for others ``value`` itself, as the Python number promotes them correctly)."""
+        if not like.is_floating_point():
+            return value
+        key = (value, like.dtype, like.device)
+        found = self._cache.get(key)
+        if found is None:
+            if len(self._cache) >= 16:
+                self._cache.clear()  # values that keep changing must not grow it forever
+            found = self._cache[key] = torch.tensor(value, dtype=like.dtype, device=like.device)
+        return found
 
 
 # -- resets ------------------------------------------------------------------------------------

@@ -127,6 +127,8 @@ class ConstraintDistance(Transform):
         self._is_constraint = isinstance(constraint, Constraint)
         # kept as a plain attribute: the key is read on every step, the property is slower
         self._out_key = self.out_keys[0]
+        # the NaN message's subject, made once rather than on every step
+        self._nan_what = f"the distance {type(constraint).__name__} computed"
 
     # -- computation -----------------------------------------------------------------------
     def _has_inputs(self, td: TensorDictBase) -> bool:
@@ -135,8 +137,6 @@ class ConstraintDistance(Transform):
 
     def _evaluate(self, td: TensorDictBase) -> torch.Tensor:
         constraint = self.constraint
-        if self._is_constraint:
-            return constraint.distance(td)
         if self._module_key is not None:
             # on a shallow selection: the module's own out-key is not left in the data
             return constraint(td.select(*self.in_keys)).get(self._module_key)
@@ -144,7 +144,13 @@ class ConstraintDistance(Transform):
 
     def _distance(self, td: TensorDictBase) -> torch.Tensor:
         try:
-            distance = self._evaluate(td)
+            if self._is_constraint:
+                # the common case, on every real and imagined step: one call, no checks (a
+                # Constraint returns [*B] by contract, also on a tensordict whose batch is
+                # shorter than its data, which the shape check below would refuse)
+                distance = self.constraint.distance(td)
+            else:
+                distance = self._evaluate(td)
         except KeyError as err:
             raise KeyError(
                 f"ConstraintDistance cannot evaluate {self.constraint!r}, which reads the keys "
@@ -153,8 +159,6 @@ class ConstraintDistance(Transform):
             ) from err
         if not self._is_constraint:
             # a user's callable or module: check what it returns, and accept [*B, 1] as well
-            # (a Constraint returns [*B] by contract, also on a tensordict whose batch is
-            # shorter than its data, which this check would refuse)
             if not isinstance(distance, torch.Tensor):
                 raise TypeError(
                     f"ConstraintDistance: the constraint {self.constraint!r} must return a "
@@ -162,7 +166,7 @@ class ConstraintDistance(Transform):
                 )
             distance = per_element(distance, td.batch_size, "the distance", self)
         if not self.allow_nan:
-            check_not_nan(distance, f"the distance {type(self.constraint).__name__} computed", self)
+            check_not_nan(distance, self._nan_what, self)
         # the spec says float32; skipping a no-op cast saves a dispatch on every step
         return distance if distance.dtype == torch.float32 else distance.to(torch.float32)
 

@@ -16,9 +16,14 @@ from torchrl_safe._utils import (
     check_nested_key,
     check_positive,
     missing_key,
-    read_key,
 )
-from torchrl_safe.transforms._utils import check_not_nan, parent_reset_keys, per_element, reset_mask
+from torchrl_safe.transforms._utils import (
+    ScalarTensors,
+    check_not_nan,
+    parent_reset_keys,
+    per_element,
+    reset_mask,
+)
 
 __all__ = ["PotentialFieldReward"]
 
@@ -181,9 +186,11 @@ class PotentialFieldReward(Transform):
             in_keys=[keys["in_key"], keys["reward_key"]],
             out_keys=[keys["reward_key"], keys["task_reward_key"], keys["safety_reward_key"]],
         )
+        self._scalars = ScalarTensors()
         # plain attributes: read on every step, faster than the key properties
         self._in_key, self._reward_key = self.in_keys
         _, self._task_key, self._safety_key = self.out_keys
+        self._in_key_repr = repr(self._in_key)  # the NaN message's subject, made once
 
     @property
     def floor(self) -> float:
@@ -193,22 +200,33 @@ class PotentialFieldReward(Transform):
     def field(self, distance: torch.Tensor) -> torch.Tensor:
         """The potential field :math:`-c \\max(x, \\varepsilon)^{-p}` of a distance tensor."""
         if not self.allow_nan:
-            check_not_nan(distance, repr(self._in_key), self)
-        # clamp_min allocates a fresh tensor, so the rest can work in place on it
-        return distance.clamp_min(self.eps).pow_(-self.power).mul_(-self.coef)
+            check_not_nan(distance, self._in_key_repr, self)
+        # clamp_min allocates a fresh tensor, so the rest can work in place on it; -c as a
+        # cached 0-d tensor, as a Python number would be wrapped anew on every call
+        field = distance.clamp_min(self.eps).pow_(-self.power)
+        return field.mul_(self._scalars.get(-self.coef, field))
 
     # -- computation -----------------------------------------------------------------------
     def _write(self, td: TensorDictBase, task_key: NestedKey) -> TensorDictBase:
-        distance = read_key(td, self._in_key, self)
+        # this runs on every real and imagined step: two reads, five tensor ops, three writes
+        distance = td.get(self._in_key, None)
+        if distance is None:
+            raise missing_key(self, self._in_key, td)
         task = td.get(task_key, None)
         if task is None:
             raise missing_key(self, task_key, td)
         distance = per_element(distance, td.batch_size, self._in_key, self)
-        # computed in the reward's dtype and shape: [*B] distances against [*B, 1] rewards
-        # (the no-op cast is skipped: this runs on every step)
+        if distance.shape != task.shape:
+            # [*B] distances against [*B, 1] rewards: viewed in the reward's shape (unsqueeze
+            # is the cheaper view for that common case)
+            if task.shape[-1:] == (1,) and task.shape[:-1] == distance.shape:
+                distance = distance.unsqueeze(-1)
+            else:
+                distance = distance.reshape(task.shape)
+        # computed in the reward's dtype (the no-op cast is skipped)
         if distance.dtype != task.dtype:
             distance = distance.to(task.dtype)
-        safety = self.field(distance).reshape(task.shape)
+        safety = self.field(distance)
         if self.mode == "replace":
             reward = safety
         else:

@@ -11,7 +11,13 @@ from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
 from torchrl_safe._utils import check_bool, check_finite, check_nested_key, read_key
-from torchrl_safe.transforms._utils import check_not_nan, parent_reset_keys, per_element, reset_mask
+from torchrl_safe.transforms._utils import (
+    ScalarTensors,
+    check_not_nan,
+    parent_reset_keys,
+    per_element,
+    reset_mask,
+)
 
 __all__ = ["ViolationCounter"]
 
@@ -135,9 +141,11 @@ class ViolationCounter(Transform):
             in_keys=[check_nested_key("in_key", in_key, owner=name)], out_keys=out_keys
         )
         self._in_key = self.in_keys[0]
+        self._in_key_repr = repr(self._in_key)  # the NaN message's subject, made once
         self._violation_key, self._episode_key, self._total_key = self.out_keys
         # shape [0] means "not sized yet"; the first step sizes it to the batch
         self.register_buffer("total_violations", torch.zeros(0, dtype=torch.int64))
+        self._scalars = ScalarTensors()
 
     @classmethod
     def from_cost(
@@ -224,11 +232,13 @@ class ViolationCounter(Transform):
     # -- computation -----------------------------------------------------------------------
     def _violation(self, td: TensorDictBase) -> torch.Tensor:
         value = per_element(read_key(td, self._in_key, self), td.batch_size, self._in_key, self)
+        # a cached 0-d threshold: a Python number would be wrapped anew on every step
+        threshold = self._scalars.get(self.threshold, value)
         if self.use_cost:
-            check_not_nan(value, repr(self._in_key), self, hint=_COST_HINT)
-            return value > self.threshold
-        check_not_nan(value, repr(self._in_key), self)
-        return value <= self.threshold
+            check_not_nan(value, self._in_key_repr, self, hint=_COST_HINT)
+            return value > threshold
+        check_not_nan(value, self._in_key_repr, self)
+        return value <= threshold
 
     @property
     def _done_keys(self) -> list[NestedKey]:
@@ -265,14 +275,20 @@ class ViolationCounter(Transform):
             if previous.shape != batch_size:
                 previous = previous.reshape(batch_size)
             episode = previous + violation
-        total = self._total_for(batch_size, violation.device)
-        same_device = total.device == violation.device
-        total.add_(violation if same_device else violation.to(total.device))
+        # the buffer dict directly: nn.Module's attribute lookup is slower, on every step
+        total = self._buffers["total_violations"]
+        if total.shape != batch_size:
+            total = self._total_for(batch_size, violation.device)
+        if total.device == violation.device:
+            total.add_(violation)
+            # a copy: the buffer keeps changing and a rollout stacks the entries of every step
+            written = total.clone()
+        else:
+            total.add_(violation.to(total.device))
+            written = total.to(violation.device)
         next_tensordict.set(self._violation_key, violation)
         next_tensordict.set(self._episode_key, episode)
-        # a copy: the buffer keeps changing and a rollout stacks the entries of every step
-        total = total.clone() if same_device else total.to(violation.device)
-        next_tensordict.set(self._total_key, total)
+        next_tensordict.set(self._total_key, written)
         if self.terminate_on_violation:
             for key in self._done_keys:
                 flag = next_tensordict.get(key, None)

@@ -1,0 +1,121 @@
+"""Latency per action at deployment: the distilled pi_safe and the mixture against the MPC.
+
+The thesis' argument for distilling the model-based expert into networks is the cost of a
+decision: the Step II expert plans (random shooting through the learned model) at every
+step, pi_safe and the mixture are a few small matrix products. This script times one action
+for one real state (batch ``[]``, no gradients, deterministic exploration) of:
+
+* ``pi_safe``: the deterministic tanh MLP of ``network.safe_hidden_sizes`` ([128, 128]);
+* ``mixture``: :class:`~torchrl_safe.actors.MixtureActor` over pi_free (SAC's actor,
+  ``network.hidden_sizes`` [256, 256]) and pi_safe, with the choice MLP of
+  ``network.choice_hidden_sizes`` ([64, 64]); ``evaluate="all"`` (both sub-policies run);
+* ``MPC``: :class:`~torchrl_safe.planners.RandomShootingPlanner` (N=500, k=10 by default,
+  the default sampling) on the learned-model env of Step II (a ``DynamicsModel`` of
+  ``dynamics.hidden_sizes`` [200, 200, 200], ``ConstraintDistance`` and
+  ``PotentialFieldReward``), the expert pi_safe imitates; and the same planner with
+  Step II's proposal (half of the candidates from pi_free plus noise).
+
+Networks are untrained (latency does not depend on the weights). Calls are interleaved over
+``--repeats`` rounds of ``--calls`` calls each; the table gives the median time per action
+and the MPC's time over each policy's. One torch thread (the curriculum's ``num_threads``)
+unless ``--threads``. Run by hand:
+
+    python benchmarks/deployment.py [--task reacher] [--candidates 500] [--horizon 10]
+        [--calls 50] [--repeats 5] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the recipes package
+
+from recipes.common.factories import make_policy_network, mlp_over  # noqa: E402
+from torchrl_safe.actors import MixtureActor  # noqa: E402
+from torchrl_safe.envs import LearnedModelEnv, get_task, make_constraint, make_env  # noqa: E402
+from torchrl_safe.models import DynamicsModel  # noqa: E402
+from torchrl_safe.planners import RandomShootingPlanner  # noqa: E402
+from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward  # noqa: E402
+
+
+def build(task: str, candidates: int, horizon: int):
+    real = make_env(task, seed=0)
+    keys = ["observation", *get_task(task).context_keys]
+    torch.manual_seed(0)
+    pi_free = make_policy_network(real, [256, 256], "relu", keys)
+    pi_safe = make_policy_network(real, [128, 128], "relu", keys, stochastic=False)
+    choice = TensorDictModule(mlp_over(real, keys, 2, [64, 64], "relu"), keys, ["choice_logits"])
+    with torch.no_grad():
+        fake = real.fake_tensordict()
+        for module in (pi_free, pi_safe, choice):
+            module(fake.clone())  # initialise the lazy first layers
+    mixture = MixtureActor(choice, [pi_free, pi_safe], mode="argmax")
+    obs_dim = real.observation_spec["observation"].shape[-1]
+    act_dim = real.action_spec.shape[-1]
+    model = DynamicsModel(obs_dim, act_dim, hidden_sizes=(200, 200, 200))
+    model_env = TransformedEnv(
+        LearnedModelEnv(model, real, task=task), ConstraintDistance(make_constraint(task))
+    )
+    model_env.append_transform(PotentialFieldReward(coef=1e-4))
+    mpc = RandomShootingPlanner(model_env, planning_horizon=horizon, num_candidates=candidates)
+    expert = RandomShootingPlanner(
+        model_env,
+        planning_horizon=horizon,
+        num_candidates=candidates,
+        proposal=pi_free,
+        proposal_noise=0.3,
+        proposal_fraction=0.5,
+    )
+    return real, {"pi_safe": pi_safe, "mixture": mixture, "MPC": mpc, "MPC + proposal": expert}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", default="reacher")
+    parser.add_argument("--candidates", type=int, default=500)
+    parser.add_argument("--horizon", type=int, default=10)
+    parser.add_argument("--calls", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    real, policies = build(args.task, args.candidates, args.horizon)
+    state = real.reset()
+    times = {name: [] for name in policies}
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for policy in policies.values():  # warm-up
+            for _ in range(3):
+                policy(state.clone())
+        for _ in range(args.repeats):
+            for name, policy in policies.items():
+                calls = args.calls if not name.startswith("MPC") else max(1, args.calls // 10)
+                inputs = [state.clone() for _ in range(calls)]
+                start = time.perf_counter()
+                for td in inputs:
+                    policy(td)
+                times[name].append((time.perf_counter() - start) / calls)
+    real.close()
+    median = {name: statistics.median(t) for name, t in times.items()}
+    print(
+        f"latency per action on {args.task}, one state, torch threads {torch.get_num_threads()}; "
+        f"MPC: N={args.candidates}, k={args.horizon}"
+    )
+    print(f"{'policy':<16}{'us/action':>11}{'MPC / it':>10}{'MPC+prop. / it':>16}")
+    for name, t in median.items():
+        print(
+            f"{name:<16}{1e6 * t:>11.1f}{median['MPC'] / t:>10.1f}"
+            f"{median['MPC + proposal'] / t:>16.1f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
