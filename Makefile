@@ -32,7 +32,7 @@ docs: install
 # the main job: the three-step curriculum with its defaults, on Reacher unless TASK says
 # otherwise (resumes if interrupted)
 run: install
-	WANDB_MODE=$${WANDB_MODE:-offline} $(PY) recipes/curriculum/curriculum.py env.task=$(TASK)
+	WANDB_MODE=$${WANDB_MODE:-offline} $(PY) recipes/curriculum/curriculum.py task=$(TASK)
 
 demo: install
 	$(PY) recipes/demo_tasks.py

@@ -60,9 +60,23 @@ def summaries(runs: Path, seeds, prefix: str, label: str):
         yield seed, s
 
 
-def curriculum_table(runs: Path, seeds) -> None:
+def task_columns(s1: dict, s2: dict, s3: dict) -> dict:
+    """The task's own measures (Racecar: goal reached, Ant: x displacement), if recorded."""
+    columns = {}
+    for name, summary, key in (
+        ("pi_free (free)", s1, "pi_free_metrics_free_twin"),
+        ("pi_safe", s2, "pi_safe_metrics_constrained"),
+        ("mixture", s3, "mixture_metrics_constrained"),
+        ("shielded", s3, "shielded_mixture_metrics_constrained"),
+    ):
+        for measure, value in (summary.get(key) or {}).items():
+            columns[f"{name} {measure}"] = value
+    return columns
+
+
+def curriculum_table(runs: Path, seeds, task: str = "reacher") -> None:
     rows = []
-    for seed, s in summaries(runs, seeds, "reacher", "curriculum"):
+    for seed, s in summaries(runs, seeds, task, "curriculum"):
         s1, s2, s3 = s["step1"], s["step2"], s["step3"]
         rows.append(
             {
@@ -80,14 +94,20 @@ def curriculum_table(runs: Path, seeds) -> None:
                 "random ret.": s["random_return_free_twin"],
                 "normalised": s["mixture_normalised_return"],
                 "SAFE share": s3["mixture_safe_choice_share"],
+                "pi_safe eval viol.": s2["eval_violations"],
+                "mixture eval viol.": s3["eval_violations"],
+                "shielded eval viol.": s3.get("shielded_eval_violations"),
+                **task_columns(s1, s2, s3),
             }
         )
-    print_table(rows)
+    print_table(rows, title=f"\ncurriculum on {task}:")
 
 
-def baseline_table(runs: Path, seeds, name: str) -> None:
+def baseline_table(runs: Path, seeds, name: str, task: str = "reacher") -> None:
     rows = []
-    for seed, s in summaries(runs, seeds, name, name):
+    # Reacher's baseline runs are <name>_s<seed>; the other tasks' <name>_<task>_s<seed>
+    prefix = name if task == "reacher" else f"{name}_{task}"
+    for seed, s in summaries(runs, seeds, prefix, name):
         rows.append(
             {
                 "seed": seed,
@@ -101,7 +121,7 @@ def baseline_table(runs: Path, seeds, name: str) -> None:
                 "wall time (s)": s["wall_time_s"],
             }
         )
-    print_table(rows, title=f"\n{name}:")
+    print_table(rows, title=f"\n{name} on {task}:")
 
 
 def ablation_tables(runs: Path, seeds) -> None:
@@ -162,11 +182,14 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=Path, default=Path("outputs/results"))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--tasks", nargs="+", default=["reacher"])
     args = parser.parse_args(argv)
-    curriculum_table(args.runs, args.seeds)
-    baseline_table(args.runs, args.seeds, "cpo")
-    baseline_table(args.runs, args.seeds, "ppol")
-    ablation_tables(args.runs, args.seeds)
+    for task in args.tasks:
+        curriculum_table(args.runs, args.seeds, task)
+        baseline_table(args.runs, args.seeds, "cpo", task)
+        baseline_table(args.runs, args.seeds, "ppol", task)
+    if "reacher" in args.tasks:
+        ablation_tables(args.runs, args.seeds)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,6 @@ import warnings
 from pathlib import Path
 
 import pytest
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from recipes.common import (
@@ -18,6 +17,7 @@ from recipes.common import (
     DamagedRunError,
     check_recipe_config,
     check_stored_config,
+    compose_recipe_config,
     validate_config,
 )
 from recipes.common.config_check import Schema, integer, one_of
@@ -30,17 +30,13 @@ CONFIGS = {
     "cpo": RECIPES / "cpo" / "config.yaml",
     "ppo_lagrangian": RECIPES / "ppo_lagrangian" / "config.yaml",
     "compare": RECIPES / "compare" / "config.yaml",
-    "ablations": RECIPES / "ablations" / "config.yaml",  # composed by hydra (a defaults list)
+    "ablations": RECIPES / "curriculum" / "ablations.yaml",  # extends the curriculum's
 }
 
 
 def load(recipe, *overrides):
-    """A recipe's config.yaml (its hydra section and interpolations included) + overrides."""
-    if recipe == "ablations":
-        with initialize_config_dir(config_dir=str(RECIPES), version_base="1.3"):
-            return compose("ablations/config", overrides=list(overrides))
-    cfg = OmegaConf.load(CONFIGS[recipe])
-    return OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+    """A recipe's config as hydra composes it (defaults, task group) from these overrides."""
+    return compose_recipe_config(recipe, list(overrides))
 
 
 def refusal(recipe, *overrides) -> str:
@@ -133,7 +129,9 @@ def test_one_error_names_every_bad_key():
 
 
 def test_unknown_missing_and_unresolvable_keys_are_named():
-    cfg = load("curriculum", "planner.num_candidate=5")  # a misspelt key added to the config
+    # a misspelt key added to the config ("+": hydra itself refuses unknown keys otherwise)
+    cfg = load("curriculum", "+planner.num_candidate=5")
+    OmegaConf.set_struct(cfg, False)
     del cfg.safeguard.epochs
     cfg.mixture.horizon = "${planner.nowhere}"
     with pytest.raises(ConfigError) as info:
@@ -163,7 +161,7 @@ def test_compare_config_rules():
     assert "aggregate='median': must be one of 'mean', 'per_seed'" in message
     assert "baselines.cpo.enabled='maybe': must be true or false" in message
     check_recipe_config(
-        load("compare", "seeds=[0,1]", "curriculum.run_dir=c_{seed}"), recipe="compare"
+        load("compare", "seeds=[0,1]", "curriculum.run_dir='c_{seed}'"), recipe="compare"
     )
 
 
@@ -193,7 +191,7 @@ def test_a_step_stores_only_the_sections_its_results_depend_on(tmp_path):
     assert set(conf.keys()) == {
         "seed", "env", "collector", "replay_buffer", "optim", "network", "dynamics", "eval"
     }  # fmt: skip
-    assert set(conf.network.keys()) == {"hidden_sizes", "activation"}
+    assert set(conf.network.keys()) == {"hidden_sizes", "activation", "task_features"}
     assert set(conf.eval.keys()) == {"episodes"}  # eval.checkpoint_every is not a result
     assert sorted(p.name for p in (tmp_path / "step1_free").iterdir()) == [
         "checkpoint.pt",
@@ -381,3 +379,32 @@ def test_the_ablations_check_their_own_section_and_the_curriculum_keys():
     assert "ablation.combined_weights=[]: must be a non-empty list of reals > 0" in message
     assert "frames_per_batch must be a multiple of its num_envs" in message
     assert "planner.num_candidates=0: must be an int >= 1" in message
+
+
+# -- task groups -----------------------------------------------------------------------------
+@pytest.mark.parametrize("recipe", ["curriculum", "ablations", "cpo", "ppo_lagrangian"])
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_task_group_sets_the_task_and_its_settings(recipe, task):
+    cfg = load(recipe, f"task={task}")
+    assert cfg.env.task == task and cfg.env.settings == task
+    check_recipe_config(cfg, recipe=recipe)
+
+
+def test_task_groups_differ_where_the_tasks_need_it():
+    reacher, racecar, ant = (load("curriculum", f"task={t}") for t in ("reacher", "racecar", "ant"))
+    assert reacher.collector.total_frames < racecar.collector.total_frames
+    assert racecar.collector.total_frames <= ant.collector.total_frames
+    assert load("curriculum").env.task == "reacher"  # no task=...: the Reacher job
+
+
+def test_env_task_alone_is_refused_naming_the_task_group():
+    message = refusal("curriculum", "env.task=racecar")
+    assert "env.task must equal env.settings" in message
+    assert "task=<name>" in message
+    assert "env.task must equal env.settings" in refusal("cpo", "env.task=ant")
+
+
+def test_ablations_take_the_curriculum_task_group():
+    cfg = load("ablations", "task=racecar")
+    assert cfg.collector.total_frames == load("curriculum", "task=racecar").collector.total_frames
+    assert "ablation" in cfg

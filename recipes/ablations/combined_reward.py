@@ -11,7 +11,7 @@ eval_rollouts.pt; at the top, summary.json (one row per weight, plus the curricu
 if it is finished) and fig4_9a_violation.png (pi_safe's evaluation episode with the most
 violations, of the smallest weight that has one). Resumable like the curriculum.
 
-    python recipes/ablations/combined_reward.py [run_dir=... seed=... env.task=...]
+    python recipes/ablations/combined_reward.py [run_dir=... seed=... task=...]
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from recipes.common import SafeguardSetting, StepArtifacts, train_safeguard, wri
 from recipes.common.config_check import check_stored_config
 from recipes.common.config_schemas import STEP_KEYS, check_recipe_config
 from recipes.common.evaluation import episode_violations
+from recipes.common.factories import set_num_threads
 from torchrl_safe.diagnostics import plot_violating_path
 from torchrl_safe.envs import make_constraint
 
@@ -73,6 +74,7 @@ def draw_violation(cfg: DictConfig, weights, out: Path) -> str | None:
 def run(cfg: DictConfig) -> dict:
     # the whole config, then the stored values of Step I and of every weight, before any work
     check_recipe_config(cfg, recipe="ablations", steps=["step1_free"])
+    set_num_threads(cfg)
     weights = list(cfg.ablation.combined_weights)
     steps = {weight_step(w): STEP_KEYS[STEP] for w in weights}
     check_stored_config(cfg.run_dir, cfg, steps, resume=cfg.resume)
@@ -108,7 +110,7 @@ def run(cfg: DictConfig) -> dict:
     return result
 
 
-@hydra.main(version_base="1.3", config_path="..", config_name="ablations/config")
+@hydra.main(version_base="1.3", config_path="../curriculum", config_name="ablations")
 def main(cfg: DictConfig):
     run(cfg)
 

@@ -27,7 +27,7 @@ absent if none violated), fig4_9e_return.png, fig4_9f_violations.png and, with a
 episode, ppo_switch_violation.png (positions coloured by choice) and
 fig4_9b_violating_path.png (its violating steps marked).
 
-    python recipes/ablations/ppo_switch.py [run_dir=... env.task=... seed=...]
+    python recipes/ablations/ppo_switch.py [run_dir=... task=... seed=...]
 """
 
 from __future__ import annotations
@@ -58,6 +58,8 @@ from recipes.common import (
     make_safe_policy,
     mlp_over,
     run_onpolicy,
+    set_num_threads,
+    task_features,
 )
 from recipes.common.config_schemas import check_recipe_config
 from recipes.common.evaluation import episode_violations
@@ -122,7 +124,15 @@ def make_switch_agent(cfg: DictConfig, env: EnvBase):
     )
     p = cfg.ablation.ppo_switch
     critic = ValueOperator(
-        mlp_over(env, keys, 1, p.critic_hidden_sizes, cfg.network.activation), in_keys=keys
+        mlp_over(
+            env,
+            keys,
+            1,
+            p.critic_hidden_sizes,
+            cfg.network.activation,
+            features=task_features(cfg),
+        ),
+        in_keys=keys,
     )
     with torch.no_grad():
         critic(env.fake_tensordict())
@@ -285,6 +295,7 @@ def run(cfg: DictConfig) -> dict:
     # this ablation, before any work
     steps = ["step1_free", "step2_safeguard", STEP]
     check_recipe_config(cfg, recipe="ablations", steps=steps, store=STEP)
+    set_num_threads(cfg)
     art = StepArtifacts(cfg.run_dir, STEP)
     p = cfg.ablation.ppo_switch
     settings = OnPolicySettings(
@@ -317,7 +328,7 @@ def run(cfg: DictConfig) -> dict:
     return summary
 
 
-@hydra.main(version_base="1.3", config_path="..", config_name="ablations/config")
+@hydra.main(version_base="1.3", config_path="../curriculum", config_name="ablations")
 def main(cfg: DictConfig):
     run(cfg)
 

@@ -11,7 +11,7 @@ drawn next to the curriculum's. Outputs in ``<run_dir>/ablation_step2_alone/``: 
 round history (dagger_history.json), pi_safe.pt, eval_rollouts.pt, fig4_9c_return.png and
 fig4_9d_violations.png. Resumable like the curriculum.
 
-    python recipes/ablations/step2_alone.py [run_dir=... seed=... env.task=...]
+    python recipes/ablations/step2_alone.py [run_dir=... seed=... task=...]
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from omegaconf import DictConfig
 
 from recipes.common import SafeguardSetting, StepArtifacts, train_safeguard
 from recipes.common.config_schemas import check_recipe_config
+from recipes.common.factories import set_num_threads
 from torchrl_safe.diagnostics import plot_curves
 
 STEP = "ablation_step2_alone"
@@ -66,6 +67,7 @@ def curriculum_curves(cfg: DictConfig):
 def run(cfg: DictConfig) -> dict:
     # the whole config, and the stored values of Step I and of this ablation, before any work
     check_recipe_config(cfg, recipe="ablations", steps=["step1_free", STEP], store=STEP)
+    set_num_threads(cfg)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         summary = art.skip()
@@ -113,7 +115,7 @@ def run(cfg: DictConfig) -> dict:
     return summary
 
 
-@hydra.main(version_base="1.3", config_path="..", config_name="ablations/config")
+@hydra.main(version_base="1.3", config_path="../curriculum", config_name="ablations")
 def main(cfg: DictConfig):
     run(cfg)
 

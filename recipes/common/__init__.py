@@ -18,8 +18,9 @@ from recipes.common.config_schemas import (
     SCHEMAS,
     STEP_KEYS,
     check_recipe_config,
+    compose_recipe_config,
 )
-from recipes.common.evaluation import evaluate_policy
+from recipes.common.evaluation import evaluate_policy, task_measures
 from recipes.common.factories import (
     log_metrics,
     make_dynamics_model,
@@ -30,6 +31,8 @@ from recipes.common.factories import (
     make_sac_loss,
     make_sac_optimizer,
     mlp_over,
+    set_num_threads,
+    task_features,
 )
 from recipes.common.faults import FAULT_ENV, fault_point
 from recipes.common.model_env import (
@@ -66,7 +69,7 @@ from recipes.common.rounds import (
     make_step_logger,
     run_dagger_rounds,
 )
-from recipes.common.safeguard import SafeguardSetting, make_expert, train_safeguard
+from recipes.common.safeguard import SafeguardSetting, make_expert, num_elites, train_safeguard
 
 __all__ = [
     "CURRICULUM_STEPS",
@@ -84,12 +87,14 @@ __all__ = [
     "SafeguardSetting",
     "StepInputs",
     "check_recipe_config",
+    "compose_recipe_config",
     "check_stored_config",
     "dagger_settings",
     "dagger_totals",
     "derive_seed",
     "ends_episodes",
     "evaluate_policy",
+    "task_measures",
     "fault_point",
     "find_violation_counter",
     "finish_step",
@@ -111,12 +116,15 @@ __all__ = [
     "make_sac_optimizer",
     "make_step_logger",
     "mlp_over",
+    "set_num_threads",
+    "task_features",
     "run_dagger_rounds",
     "run_onpolicy",
     "save_onpolicy_checkpoint",
     "scalar_info",
     "steps_to_limit",
     "train_safeguard",
+    "num_elites",
     "validate_config",
     "write_json_atomic",
 ]

@@ -14,7 +14,10 @@ planners', DynamicsTrainer's and the losses' own argument checks.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from pathlib import Path
 
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
 from recipes.common.config_check import (
@@ -37,7 +40,15 @@ from recipes.common.config_check import (
 from recipes.common.factories import ACTIVATIONS, LOGGER_BACKENDS
 from torchrl_safe.envs import TASKS
 
-__all__ = ["CURRICULUM_STEPS", "NEVER_COMPARED", "SCHEMAS", "STEP_KEYS", "check_recipe_config"]
+__all__ = [
+    "CURRICULUM_STEPS",
+    "NEVER_COMPARED",
+    "RECIPE_CONFIGS",
+    "SCHEMAS",
+    "STEP_KEYS",
+    "check_recipe_config",
+    "compose_recipe_config",
+]
 
 CURRICULUM_STEPS = ("step1_free", "step2_safeguard", "step3_mixture")
 
@@ -53,6 +64,8 @@ COMMON = {
     "run_dir": string(),
     "resume": one_of(*RESUME_MODES),
     "env.task": one_of(*sorted(TASKS)),
+    # which task/<name>.yaml the config was composed with (task=...): its settings
+    "env.settings": one_of(*sorted(TASKS)),
     "env.device": torch_device(),
     "eval.episodes": COUNT,
     "logger.backend": one_of(*LOGGER_BACKENDS),
@@ -66,13 +79,24 @@ def _at_most(small: str, large: str) -> CrossRule:
     return CrossRule((small, large), lambda a, b: a <= b, f"{small} must be <= {large}")
 
 
+#: env.task alone (without task=...) would run a task with another task's budgets and planner
+TASK_SETTINGS = CrossRule(
+    ("env.task", "env.settings"),
+    lambda task, settings: task == settings,
+    "env.task must equal env.settings, the task whose settings were loaded: choose the task "
+    "with task=<name> (it sets env.task and that task's budgets), not env.task=<name>",
+)
+
+
 # -- the curriculum --------------------------------------------------------------------------
 CURRICULUM = Schema(
     {
         **COMMON,
+        "num_threads": COUNT,
         "collector.total_frames": COUNT,
         "collector.init_random_frames": integer(minimum=0),
         "collector.frames_per_batch": COUNT,
+        "collector.num_workers": COUNT,  # Step I's collector processes (1: this one)
         "replay_buffer.size": COUNT,
         "replay_buffer.batch_size": COUNT,
         "optim.utd_ratio": POSITIVE,
@@ -82,6 +106,7 @@ CURRICULUM = Schema(
         "optim.alpha_init": POSITIVE,
         "network.hidden_sizes": SIZES,
         "network.activation": one_of(*sorted(ACTIVATIONS)),
+        "network.task_features": boolean(),
         "network.safe_hidden_sizes": SIZES,
         "network.choice_hidden_sizes": SIZES,
         "dynamics.hidden_sizes": SIZES,
@@ -102,6 +127,10 @@ CURRICULUM = Schema(
         "planner.proposal": one_of("free", "uniform"),
         "planner.proposal_noise": NON_NEGATIVE,
         "planner.proposal_fraction": real(0, 1, low_open=True),
+        "planner.elite_fraction": real(0, 1, low_open=True),
+        "planner.action_penalty": NON_NEGATIVE,
+        # RandomShootingPlanner(sampling=): how the non-proposal candidates are drawn
+        "planner.sampling": one_of("uniform", "gaussian", "colored"),
         "safeguard.rounds": COUNT,
         "safeguard.steps_per_round": COUNT,
         "safeguard.beta": UNIT,
@@ -117,8 +146,15 @@ CURRICULUM = Schema(
         "eval.checkpoint_every": COUNT,
     },
     cross=(
+        TASK_SETTINGS,
         _at_most("collector.frames_per_batch", "collector.total_frames"),
         _at_most("collector.init_random_frames", "collector.total_frames"),
+        # each of Step I's collector workers collects an equal share of every batch
+        CrossRule(
+            ("collector.frames_per_batch", "collector.num_workers"),
+            lambda frames, workers: frames % workers == 0,
+            "frames_per_batch must be a multiple of num_workers (equal shares per worker)",
+        ),
         # Step I trains int(frames_per_batch * utd_ratio) times per batch: at least once
         CrossRule(
             ("collector.frames_per_batch", "optim.utd_ratio"),
@@ -149,10 +185,12 @@ ONPOLICY = {
     "optim.cost_lmbda": UNIT,
     "network.hidden_sizes": SIZES,
     "network.activation": one_of(*sorted(ACTIVATIONS)),
+    "network.task_features": boolean(),
     "network.init_scale": POSITIVE,
     "eval.every_batches": COUNT,
 }
 ONPOLICY_CROSS = (
+    TASK_SETTINGS,
     _at_most("collector.frames_per_batch", "collector.total_frames"),
     # each env contributes one row of T steps to a batch [envs, T]
     CrossRule(
@@ -267,6 +305,7 @@ NEVER_COMPARED = ("run_dir", "resume", "logger", "debug", "hydra", "num_threads"
 STEP1_MODELS = (
     "network.hidden_sizes",
     "network.activation",
+    "network.task_features",
     "dynamics.hidden_sizes",
     "dynamics.ensemble_size",
 )
@@ -280,6 +319,7 @@ STEP_KEYS = {
         "optim",
         "network.hidden_sizes",
         "network.activation",
+        "network.task_features",
         "dynamics",
         "eval.episodes",
     ),
@@ -304,6 +344,9 @@ STEP_KEYS = {
         "planner.potential_coef",
         "planner.potential_eps",
         "planner.safety_margin",
+        "planner.elite_fraction",
+        "planner.action_penalty",
+        "planner.sampling",
         "mixture",
         "eval.episodes",
     ),
@@ -362,11 +405,7 @@ def check_recipe_config(
             ones of a started step while ``resume`` is not ``"force"``.
 
     Examples:
-        >>> from pathlib import Path
-        >>> from omegaconf import OmegaConf
-        >>> import recipes
-        >>> cfg = OmegaConf.load(Path(recipes.__file__).parent / "cpo" / "config.yaml")
-        >>> cfg.collector.total_frames = 0
+        >>> cfg = compose_recipe_config("cpo", ["collector.total_frames=0"])
         >>> try:
         ...     check_recipe_config(cfg, recipe="cpo")
         ... except ValueError as err:
@@ -382,3 +421,47 @@ def check_recipe_config(
     if steps:
         keys = {step: STEP_KEYS[step] for step in steps}
         check_stored_config(cfg.run_dir, cfg, keys, resume=cfg.resume, store=store)
+
+
+RECIPES_DIR = Path(__file__).resolve().parents[1]
+#: where each recipe's hydra config lives: (folder under recipes/, config name). The
+#: ablations' config extends the curriculum's and sits beside it, so that both take task=...
+RECIPE_CONFIGS = {
+    "curriculum": ("curriculum", "config"),
+    "ablations": ("curriculum", "ablations"),
+    "cpo": ("cpo", "config"),
+    "ppo_lagrangian": ("ppo_lagrangian", "config"),
+    "compare": ("compare", "config"),
+}
+
+
+def compose_recipe_config(recipe: str, overrides: Sequence[str] = ()) -> DictConfig:
+    """The config ``recipe``'s ``@hydra.main`` would get from these command-line overrides.
+
+    Composed by hydra's compose API from the recipe's own folder (defaults lists and task
+    groups included), without running anything: what tests, sweeps and tools use to see or
+    check a recipe's config. Inside a running hydra app (whose global state is in use) the
+    composition happens on a fresh hydra instance and the app's is put back afterwards.
+
+    Args:
+        recipe (str): one of :data:`RECIPE_CONFIGS`.
+        overrides (sequence of str): hydra overrides, e.g. ``["task=racecar", "seed=1"]``.
+
+    Examples:
+        >>> cfg = compose_recipe_config("curriculum", ["task=racecar"])
+        >>> cfg.env.task, cfg.collector.total_frames > 0
+        ('racecar', True)
+    """
+    if recipe not in RECIPE_CONFIGS:
+        raise ValueError(f"recipe must be one of {sorted(RECIPE_CONFIGS)}, got {recipe!r}.")
+    folder, name = RECIPE_CONFIGS[recipe]
+    instance = GlobalHydra.instance()
+    running = instance.hydra if instance.is_initialized() else None
+    if running is not None:
+        instance.clear()
+    try:
+        with initialize_config_dir(str(RECIPES_DIR / folder), version_base="1.3"):
+            return compose(name, overrides=list(overrides))
+    finally:
+        if running is not None:
+            GlobalHydra.instance().initialize(running)

@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase, TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe.transforms import ViolationCounter
 
-__all__ = ["evaluate_policy", "episode_violations"]
+__all__ = ["evaluate_policy", "episode_violations", "task_measures"]
+
+#: what evaluate_policy returns for every task; the rest are the task's own measures
+EVAL_KEYS = ("return", "violations", "violating_episodes", "length")
 
 
 def episode_violations(rollout) -> int:
@@ -22,7 +28,13 @@ def episode_violations(rollout) -> int:
 
 
 def evaluate_policy(
-    env: EnvBase, policy, episodes: int, max_steps: int, *, rollouts: list | None = None
+    env: EnvBase,
+    policy,
+    episodes: int,
+    max_steps: int,
+    *,
+    rollouts: list | None = None,
+    metrics: Callable[[TensorDictBase], dict[str, float]] | None = None,
 ) -> dict[str, float]:
     """Runs ``episodes`` episodes deterministically (no grad); mean return and violations.
 
@@ -30,14 +42,17 @@ def evaluate_policy(
     env's ``cost`` (0 in a free twin), put on top of ``env`` for the evaluation only (``env``
     itself is not changed), so that every number of a run comes from the same counter.
 
-    With ``rollouts`` (a list), each episode's rollout is appended to it.
+    With ``rollouts`` (a list), each episode's rollout is appended to it. With ``metrics``
+    (a task's :attr:`~torchrl_safe.envs.TaskSpec.episode_metrics`), its measures of every
+    episode are averaged into the result too (e.g. ``goal_reached``: the fraction of
+    episodes that reached the goal).
 
     Returns:
-        ``{"return", "violations", "violating_episodes", "length"}``, means over episodes
-        except ``violating_episodes`` (a count).
+        ``{"return", "violations", "violating_episodes", "length", *metrics}``, means over
+        episodes except ``violating_episodes`` (a count).
     """
     counted = TransformedEnv(env, ViolationCounter.from_cost("cost"), auto_unwrap=False)
-    returns, violations, lengths = [], [], []
+    returns, violations, lengths, measured = [], [], [], {}
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             td = counted.rollout(max_steps, policy, break_when_any_done=True)
@@ -46,10 +61,18 @@ def evaluate_policy(
             returns.append(float(td["next", "reward"].sum()))
             violations.append(episode_violations(td))
             lengths.append(td.numel())
+            for name, value in (metrics(td) if metrics is not None else {}).items():
+                measured.setdefault(name, []).append(value)
     n = float(episodes)
     return {
         "return": sum(returns) / n,
         "violations": sum(violations) / n,
         "violating_episodes": sum(v > 0 for v in violations),
         "length": sum(lengths) / n,
+        **{name: sum(values) / n for name, values in measured.items()},
     }
+
+
+def task_measures(result: dict[str, float]) -> dict[str, float]:
+    """The task's own measures in an :func:`evaluate_policy` result (goal reached, ...)."""
+    return {k: v for k, v in result.items() if k not in EVAL_KEYS}

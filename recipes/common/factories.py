@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 from tensordict.nn import InteractionType, TensorDictModule
 from tensordict.nn.distributions import NormalParamExtractor
 from torch import nn
+from torchrl.collectors import BaseCollector, Collector, MultiCollector, MultiSyncCollector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -33,10 +34,33 @@ __all__ = [
     "tanh_normal_actor",
     "ScaledTanh",
     "make_dynamics_model",
+    "make_collector",
+    "reseed_collector",
+    "set_num_threads",
+    "task_features",
 ]
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "silu": nn.SiLU}
 LOGGER_BACKENDS = ("csv", "wandb", "tensorboard", "", None)
+
+
+def task_features(cfg):
+    """The task's derived network inputs (``TaskSpec.policy_features``) if
+    ``cfg.network.task_features`` is on, else ``None`` (the networks read the raw entries)."""
+    from torchrl_safe.envs import get_task
+
+    return get_task(cfg.env.task).policy_features if cfg.network.task_features else None
+
+
+def set_num_threads(cfg) -> None:
+    """Sets torch's intra-op threads to the recipe's ``num_threads``.
+
+    The recipes' networks are small: on a machine shared with other runs, torch's default
+    (a thread per core, each spinning while it waits) loses more to contention than it gains.
+    Measured on this 2-core machine with a second busy process: Racecar's Step I ran at 13
+    frames/s with torch's default and at 93 frames/s with one thread.
+    """
+    torch.set_num_threads(int(cfg.num_threads))
 
 
 def activation_class(name: str) -> type[nn.Module]:
@@ -114,9 +138,11 @@ def mlp_over(
     hidden_sizes: Sequence[int],
     activation: str,
     head: nn.Module | None = None,
+    *,
+    features=None,
 ) -> MultiInputMLP:
     """A :class:`~torchrl_safe.models.MultiInputMLP` over ``in_keys`` of ``env`` (observation,
-    context and action keys)."""
+    context and action keys), with the task's derived inputs ``features`` if given."""
     spec = env.full_observation_spec_unbatched.clone()
     spec.update(env.full_action_spec_unbatched)
     return MultiInputMLP.from_spec(
@@ -126,6 +152,7 @@ def mlp_over(
         num_cells=list(hidden_sizes),
         activation_class=activation_class(activation),
         head=head,
+        features=features,
     )
 
 
@@ -136,6 +163,8 @@ def make_policy_network(
     in_keys: Sequence[str] = ("observation",),
     stochastic: bool = True,
     scale_lb: float = 0.1,
+    *,
+    features=None,
 ):
     """A tanh-Gaussian policy (``stochastic``) or a deterministic tanh policy for ``env``.
 
@@ -147,7 +176,8 @@ def make_policy_network(
     in_keys = list(in_keys)
     if not stochastic:
         low, high = action_spec.space.low, action_spec.space.high
-        net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, ScaledTanh(low, high))
+        head = ScaledTanh(low, high)
+        net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, head, features=features)
         return TensorDictModule(net, in_keys, ["action"])
     net = mlp_over(
         env,
@@ -156,6 +186,7 @@ def make_policy_network(
         hidden_sizes,
         activation,
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=scale_lb),
+        features=features,
     )
     return tanh_normal_actor(net, in_keys, action_spec)
 
@@ -203,11 +234,13 @@ def make_sac_agent(
     hidden_sizes: Sequence[int],
     activation: str = "relu",
     in_keys: Sequence[str] = ("observation",),
+    *,
+    features=None,
 ):
     """SAC's actor and Q network for ``env``, initialised on a fake tensordict."""
-    actor = make_policy_network(env, hidden_sizes, activation, in_keys)
+    actor = make_policy_network(env, hidden_sizes, activation, in_keys, features=features)
     qvalue = ValueOperator(
-        mlp_over(env, [*in_keys, "action"], 1, hidden_sizes, activation),
+        mlp_over(env, [*in_keys, "action"], 1, hidden_sizes, activation, features=features),
         in_keys=[*in_keys, "action"],
     )
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
@@ -251,3 +284,116 @@ def make_dynamics_model(
         ensemble_size=ensemble_size,
         activation=activation_class(activation),
     )
+
+
+def make_collector(
+    env: EnvBase,
+    policy,
+    *,
+    frames_per_batch: int,
+    total_frames: int,
+    init_random_frames: int = 0,
+    num_workers: int = 1,
+    env_fn: Callable[[], EnvBase] | None = None,
+    seed: int | None = None,
+) -> BaseCollector:
+    """An off-policy collector: TorchRL's :class:`~torchrl.collectors.Collector` on ``env``, or
+    its :class:`~torchrl.collectors.MultiSyncCollector` over ``num_workers`` local processes.
+
+    With one worker this is the collector Step I has always used (same arguments, same
+    results). With more, each process builds its own env with ``env_fn`` and runs a copy of
+    ``policy`` (updated by ``collector.update_policy_weights_()``); every batch holds
+    ``frames_per_batch`` frames as ``[num_workers, frames_per_batch // num_workers]``, which
+    ``batch.reshape(-1)`` flattens as a one-worker batch is. Random frames
+    (``init_random_frames``) are counted over all workers, as with one.
+
+    Args:
+        env (EnvBase): the env a one-worker collector steps (seed it beforehand).
+        policy: the policy to collect with (a TensorDict module).
+
+    Keyword Args:
+        frames_per_batch (int): frames per batch, over all workers.
+        total_frames (int): frames to collect in all.
+        init_random_frames (int): frames of uniformly random actions before ``policy`` acts.
+        num_workers (int): ``1`` (default): ``env`` in this process; ``> 1``: that many
+            processes, which must divide ``frames_per_batch``.
+        env_fn (callable): builds a worker's env (picklable, e.g. a ``functools.partial``);
+            required when ``num_workers > 1``.
+        seed (int, optional): with ``num_workers > 1``, seeds the workers (their envs, torch
+            and numpy, each from its own seed derived from this one, by TorchRL's
+            ``MultiSyncCollector.set_seed``); ignored with one worker, whose ``env`` is
+            seeded by the caller.
+
+    Examples:
+        >>> import functools
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> from torchrl_safe.envs import make_env
+        >>> env = make_env("reacher", constrained=False, seed=0)
+        >>> collector = make_collector(
+        ...     env, RandomPolicy(env.action_spec), frames_per_batch=100, total_frames=100
+        ... )
+        >>> next(iter(collector)).shape
+        torch.Size([100])
+        >>> collector.shutdown()
+        >>> make_collector(env, None, frames_per_batch=100, total_frames=100, num_workers=3)
+        ... # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+            ...
+        ValueError: num_workers=3 must divide frames_per_batch=100 (each worker ...
+    """
+    if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+        raise ValueError(f"num_workers must be an int >= 1, got {num_workers!r}.")
+    if num_workers == 1:
+        return Collector(
+            env,
+            policy,
+            frames_per_batch=frames_per_batch,
+            total_frames=total_frames,
+            init_random_frames=init_random_frames,
+            auto_register_policy_transforms=False,
+        )
+    if frames_per_batch % num_workers:
+        raise ValueError(
+            f"num_workers={num_workers} must divide frames_per_batch={frames_per_batch} "
+            "(each worker collects an equal share of a batch)."
+        )
+    if env_fn is None:
+        raise ValueError(f"env_fn is required with num_workers={num_workers} > 1.")
+    collector = MultiSyncCollector(
+        [env_fn] * num_workers,
+        policy,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        init_random_frames=init_random_frames,
+        cat_results="stack",  # [workers, time], flattened by the caller like [time]
+        auto_register_policy_transforms=False,
+    )
+    if seed is not None:
+        collector.set_seed(seed)
+    return collector
+
+
+def reseed_collector(collector: BaseCollector, env: EnvBase, seed: int) -> None:
+    """Starts new episodes in every env of ``collector`` from ``seed`` (where a checkpoint
+    falls on episode boundaries), the same way :func:`make_collector` seeds a fresh one.
+
+    One worker: ``env.set_seed(seed)`` then ``collector.reset()``. Several: TorchRL's
+    ``set_seed`` on the workers (their envs, torch and numpy), which also resets them, so
+    that a collector made after a restart with ``make_collector(..., seed=seed)`` collects
+    what this one does.
+
+    Examples:
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> from torchrl_safe.envs import make_env
+        >>> env = make_env("reacher", constrained=False, seed=0)
+        >>> collector = make_collector(
+        ...     env, RandomPolicy(env.action_spec), frames_per_batch=50, total_frames=100
+        ... )
+        >>> reseed_collector(collector, env, 7)
+        >>> collector.shutdown()
+    """
+    if isinstance(collector, MultiCollector):
+        collector.set_seed(seed)
+    else:
+        env.set_seed(seed)
+        collector.reset()

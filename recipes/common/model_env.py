@@ -8,7 +8,12 @@ import torch
 from torchrl.envs import EnvBase, TransformedEnv
 
 from recipes.common.checkpoint import StepArtifacts
-from recipes.common.factories import make_dynamics_model, make_policy_network, make_sac_agent
+from recipes.common.factories import (
+    make_dynamics_model,
+    make_policy_network,
+    make_sac_agent,
+    task_features,
+)
 from torchrl_safe.envs import LearnedModelEnv, TaskSpec, get_task, make_constraint, make_env
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
 
@@ -55,7 +60,10 @@ def load_step1(cfg, env: EnvBase):
             "(or curriculum.py) with the same run_dir first."
         )
     keys = policy_keys(get_task(cfg.env.task))
-    actor, _ = make_sac_agent(env, cfg.network.hidden_sizes, cfg.network.activation, keys)
+    features = task_features(cfg)
+    actor, _ = make_sac_agent(
+        env, cfg.network.hidden_sizes, cfg.network.activation, keys, features=features
+    )
     actor.load_state_dict(art.load("pi_free.pt"))
     model = make_dynamics_model(
         env, cfg.dynamics.hidden_sizes, cfg.dynamics.ensemble_size, cfg.network.activation
@@ -93,5 +101,10 @@ def load_step_inputs(cfg, *, seed_offset: int) -> StepInputs:
 def make_safe_policy(cfg, env: EnvBase, keys) -> torch.nn.Module:
     """pi_safe: the deterministic policy of ``cfg.network.safe_hidden_sizes`` over ``keys``."""
     return make_policy_network(
-        env, cfg.network.safe_hidden_sizes, cfg.network.activation, keys, stochastic=False
+        env,
+        cfg.network.safe_hidden_sizes,
+        cfg.network.activation,
+        keys,
+        stochastic=False,
+        features=task_features(cfg),
     )

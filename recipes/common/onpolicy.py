@@ -39,7 +39,7 @@ from recipes.common.checkpoint import (
     ends_episodes,
 )
 from recipes.common.evaluation import evaluate_policy
-from recipes.common.factories import log_metrics
+from recipes.common.factories import log_metrics, task_features
 from recipes.common.faults import fault_point
 from recipes.common.onpolicy_curve import OnPolicyCurve
 from recipes.common.onpolicy_env import (
@@ -238,6 +238,7 @@ def run_onpolicy(
             cfg.network.activation,
             policy_keys,
             cfg.network.init_scale,
+            features=task_features(cfg),
         )
     else:
         actor, critic, cost_critic = agent(cfg, train_env)

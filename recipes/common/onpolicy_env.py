@@ -167,6 +167,8 @@ def make_onpolicy_agent(
     activation: str = "tanh",
     in_keys: Sequence[str] = ("observation",),
     init_scale: float = 0.5,
+    *,
+    features=None,
 ):
     """A tanh-Gaussian policy, a reward critic and a cost critic for ``env``.
 
@@ -186,11 +188,11 @@ def make_onpolicy_agent(
     action_spec = env.action_spec_unbatched
     act_dim = action_spec.shape[-1]
     scale = AddStateIndependentNormalScale(act_dim, init_value=math.log(init_scale))
-    net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, scale)
+    net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, scale, features=features)
     actor = tanh_normal_actor(net, in_keys, action_spec, return_log_prob=True)
 
     def critic(out_key: str) -> ValueOperator:
-        mlp = mlp_over(env, in_keys, 1, hidden_sizes, activation)
+        mlp = mlp_over(env, in_keys, 1, hidden_sizes, activation, features=features)
         return ValueOperator(mlp, in_keys=in_keys, out_keys=[out_key])
 
     value, cost_value = critic("state_value"), critic("cost_value")

@@ -14,7 +14,7 @@ from omegaconf import DictConfig
 from torchrl._utils import timeit
 
 from recipes.common.checkpoint import StepArtifacts, derive_seed
-from recipes.common.evaluation import evaluate_policy
+from recipes.common.evaluation import evaluate_policy, task_measures
 from recipes.common.model_env import load_step_inputs, make_model_env, make_safe_policy
 from recipes.common.rounds import (
     dagger_settings,
@@ -27,7 +27,7 @@ from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import BCLoss, DAggerPolicy
 from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
 
-__all__ = ["SafeguardSetting", "make_expert", "train_safeguard"]
+__all__ = ["SafeguardSetting", "make_expert", "num_elites", "train_safeguard"]
 
 #: the rollout entries kept for the figures (positions, context, what happened)
 ROLLOUT_KEYS = (
@@ -64,6 +64,12 @@ class SafeguardSetting:
     keep_rollouts: bool = False
 
 
+def num_elites(cfg: DictConfig) -> int:
+    """The elites whose mean plan the random-shooting planners act on:
+    ``planner.elite_fraction`` of ``planner.num_candidates``, at least 1 (the best plan)."""
+    return max(1, round(cfg.planner.elite_fraction * cfg.planner.num_candidates))
+
+
 def make_expert(cfg: DictConfig, model_env, proposal) -> OpenLoopPlanner:
     """Step II's expert: random shooting on ``model_env``, a predicted-safe plan executed open
     loop while reality follows it."""
@@ -74,6 +80,9 @@ def make_expert(cfg: DictConfig, model_env, proposal) -> OpenLoopPlanner:
         proposal=proposal,
         proposal_noise=cfg.planner.proposal_noise,
         proposal_fraction=cfg.planner.proposal_fraction,
+        num_elites=num_elites(cfg),
+        action_penalty=cfg.planner.action_penalty,
+        sampling=cfg.planner.sampling,
     )
     return OpenLoopPlanner(
         planner,
@@ -140,7 +149,12 @@ def train_safeguard(cfg: DictConfig, art: StepArtifacts, setting: SafeguardSetti
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
         rollouts = [] if setting.keep_rollouts else None
         safe_eval = evaluate_policy(
-            eval_env, pi_safe, cfg.eval.episodes, task.max_episode_steps, rollouts=rollouts
+            eval_env,
+            pi_safe,
+            cfg.eval.episodes,
+            task.max_episode_steps,
+            rollouts=rollouts,
+            metrics=task.episode_metrics,
         )
         eval_env.close()
     if rollouts is not None:
@@ -151,6 +165,7 @@ def train_safeguard(cfg: DictConfig, art: StepArtifacts, setting: SafeguardSetti
         "eval_steps": int(safe_eval["length"] * cfg.eval.episodes),
         "eval_violations": safe_eval["violations"] * cfg.eval.episodes,
         "pi_safe_return_constrained": safe_eval["return"],
+        "pi_safe_metrics_constrained": task_measures(safe_eval),
         "final_agreement": history[-1]["agreement"],
         "planned_calls": expert.planned_calls,
         "open_loop_calls": expert.open_loop_calls,

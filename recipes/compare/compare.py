@@ -16,7 +16,7 @@ the recipes do. Then it writes to ``out_dir``:
 Only training interactions count as real env steps, for every method (evaluation episodes do
 not), and Step I of the curriculum runs in the constraint-free twin, where nothing violates.
 
-    python recipes/compare/compare.py seeds=[0,1,2] [env.task=reacher]
+    python recipes/compare/compare.py seeds=[0,1,2] [env.task=racecar]
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def ensure_run(cfg: DictConfig, spec: DictConfig, run_dir: Path, seed: int, fini
         str(ROOT / spec.script),
         f'run_dir="{run_dir}"',
         f"seed={seed}",
-        f"env.task={cfg.env.task}",
+        f"task={cfg.env.task}",  # the recipe's task group: env.task and its budgets
         f"resume={cfg.resume}",  # a changed config refuses there, unless forced here
         *spec.overrides,
     ]

@@ -1,17 +1,24 @@
 # The three-step curriculum (thesis Algorithm 3). Every step script reads this file; the
 # defaults are the real job on Reacher (`make run`), tests shrink them with overrides.
+# `task=racecar` (or ant) picks a task: its file in task/ sets env.task and the values that
+# differ per task (Step I's budget, the planners, the DAgger rounds, the evaluation).
+defaults:
+  - _self_
+  - task: reacher
+
 seed: 0
 run_dir: outputs/curriculum/${env.task}_seed${seed}  # artifacts and checkpoints; reruns resume
 resume: auto  # auto: a rerun in run_dir with other values refuses; force: go on with them
+num_threads: 1  # torch intra-op threads: the networks are small, the CPU is shared
 
 env:
-  task: reacher  # reacher | racecar | ant
+  task: ???  # set by task/<name>.yaml: reacher | racecar | ant
+  settings: ???  # the task file loaded; must equal env.task (choose tasks with task=...)
   device:
 
 collector:  # Step I: SAC on the constraint-free twin
-  total_frames: 30000
-  init_random_frames: 2000
   frames_per_batch: 500
+  num_workers: 1  # >1: TorchRL's MultiSyncCollector over that many local processes
 
 replay_buffer:
   size: ${collector.total_frames}  # every transition of Step I is kept for the model
@@ -27,6 +34,7 @@ optim:
 network:
   hidden_sizes: [256, 256]
   activation: relu
+  task_features: true  # add the task's derived inputs (Racecar: goal/obstacles in the car's frame)
   safe_hidden_sizes: [128, 128]   # pi_safe (deterministic, trained by imitation)
   choice_hidden_sizes: [64, 64]   # the mixture's choice module
 
@@ -40,35 +48,26 @@ dynamics:
   val_fraction: 0.1
 
 planner:
-  horizon: 10
-  num_candidates: 500
-  potential_coef: 1.0e-4   # R(s) = -c x^-2 (x: constraint distance)
   potential_eps: 1.0e-3
-  safety_margin: 0.02      # a plan is "predicted safe" if its distance stays above this
   open_loop: true          # execute a predicted-safe plan without replanning
   open_loop_tolerance: 0.5 # ... while observed states stay this close (in model delta stds)
   proposal: free           # candidates from pi_free + noise ("free") or uniform ("uniform")
   proposal_noise: 0.3
   proposal_fraction: 0.5   # the rest of the candidates are uniform action sequences
+  elite_fraction: 0.05     # act on the mean of the best 5 % of the plans where predicted safe
+  sampling: colored        # sampled sequences: uniform, gaussian (CEM's first iteration) or colored (iCEM noise)
 
 safeguard:  # Step II: DAgger into pi_safe
-  rounds: 4
-  steps_per_round: 1000
   beta: 0.5           # probability that the expert acts in round i is beta**i
   epochs: 20
 
 mixture:  # Step III: choice imitation
-  rounds: 4
-  steps_per_round: 1000
-  num_candidates: 64
-  horizon: 10
   safety_weight: 1.0  # reward = task_reward + weight * potential field
   safe_class_weight: 5.0  # weight of the (rare) SAFE labels in the choice imitation loss
   beta: 0.5
   epochs: 20
 
 eval:
-  episodes: 10
   checkpoint_every: 1  # collector batches between Step I checkpoints
 
 logger:

@@ -32,6 +32,7 @@ from torchrl.envs.utils import RandomPolicy
 
 from recipes.common import StepArtifacts, evaluate_policy, write_json_atomic
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
+from recipes.common.factories import set_num_threads
 from torchrl_safe.diagnostics import plot_choice_paths, plot_curves
 from torchrl_safe.envs import get_task, make_constraint, make_env
 
@@ -147,6 +148,7 @@ def print_summary(cfg, s1, s2, s3, plots: Path, seconds: float, random: float) -
 def run(cfg: DictConfig) -> dict:
     # every step's config at once, before Step I: a bad or changed Step III key refuses now
     check_recipe_config(cfg, recipe="curriculum", steps=CURRICULUM_STEPS)
+    set_num_threads(cfg)
     start = time.perf_counter()
     s1 = run_step1(cfg)
     if "interrupted_at" in s1:

@@ -13,6 +13,7 @@ collected transitions.
 
 from __future__ import annotations
 
+import functools
 import sys
 from pathlib import Path
 
@@ -25,7 +26,6 @@ import torch
 import tqdm
 from omegaconf import DictConfig
 from torchrl._utils import timeit
-from torchrl.collectors import Collector
 
 from recipes.common import (
     StepArtifacts,
@@ -41,8 +41,12 @@ from recipes.common import (
     make_sac_loss,
     make_sac_optimizer,
     make_step_logger,
+    set_num_threads,
+    task_features,
+    task_measures,
 )
 from recipes.common.config_schemas import check_recipe_config
+from recipes.common.factories import make_collector, reseed_collector
 from torchrl_safe.diagnostics import plot_dynamics_history
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.models import DynamicsTrainer, train_val_gap
@@ -53,6 +57,7 @@ STEP = "step1_free"
 def run(cfg: DictConfig) -> dict:
     # the whole config, and the values this run_dir's Step I was made with, before any work
     check_recipe_config(cfg, recipe="curriculum", steps=[STEP], store=STEP)
+    set_num_threads(cfg)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()
@@ -62,7 +67,11 @@ def run(cfg: DictConfig) -> dict:
 
     train_env = make_env(cfg.env.task, constrained=False, seed=cfg.seed, device=cfg.env.device)
     actor, qvalue = make_sac_agent(
-        train_env, cfg.network.hidden_sizes, cfg.network.activation, policy_keys
+        train_env,
+        cfg.network.hidden_sizes,
+        cfg.network.activation,
+        policy_keys,
+        features=task_features(cfg),
     )
     loss, target_updater = make_sac_loss(
         actor, qvalue, cfg.optim.gamma, cfg.optim.target_update_polyak, cfg.optim.alpha_init
@@ -85,13 +94,16 @@ def run(cfg: DictConfig) -> dict:
         train_env.set_seed(derive_seed(cfg.seed, STEP, batches))
 
     total = cfg.collector.total_frames
-    collector = Collector(
+    collector = make_collector(
         train_env,
         actor,
         frames_per_batch=cfg.collector.frames_per_batch,
         total_frames=max(total - collected, cfg.collector.frames_per_batch),
         init_random_frames=max(cfg.collector.init_random_frames - collected, 0),
-        auto_register_policy_transforms=False,
+        # num_workers > 1: processes, each with its own free twin, seeded from `seed`
+        num_workers=cfg.collector.num_workers,
+        env_fn=functools.partial(make_env, cfg.env.task, constrained=False, device=cfg.env.device),
+        seed=cfg.seed if checkpoint is None else derive_seed(cfg.seed, STEP, batches),
     )
     if checkpoint is not None:  # after the collector, whose start may draw random numbers
         torch.set_rng_state(checkpoint["torch_rng"])
@@ -153,8 +165,7 @@ def run(cfg: DictConfig) -> dict:
                 # what this one does. (A simulator's mid-episode state is not checkpointed: a
                 # resumed run restarts the episodes that were running.)
                 if boundary and collected < total:
-                    train_env.set_seed(derive_seed(cfg.seed, STEP, batches))
-                    collector.reset()
+                    reseed_collector(collector, train_env, derive_seed(cfg.seed, STEP, batches))
         stop = cfg.debug.stop_after_frames
         if stop is not None and collected >= stop and collected < total:
             print(f"[{STEP}] stopping after {collected} frames (debug.stop_after_frames)")
@@ -192,9 +203,10 @@ def run(cfg: DictConfig) -> dict:
     with timeit("eval"):
         episodes, steps = cfg.eval.episodes, task.max_episode_steps
         free_env = make_env(cfg.env.task, constrained=False, seed=cfg.seed + 10_000)
-        free = evaluate_policy(free_env, actor, episodes, steps)
+        metrics = task.episode_metrics
+        free = evaluate_policy(free_env, actor, episodes, steps, metrics=metrics)
         constrained_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 10_000)
-        constrained = evaluate_policy(constrained_env, actor, episodes, steps)
+        constrained = evaluate_policy(constrained_env, actor, episodes, steps, metrics=metrics)
         free_env.close()
         constrained_env.close()
     gap = train_val_gap(history)
@@ -205,6 +217,9 @@ def run(cfg: DictConfig) -> dict:
         "pi_free_return_constrained": constrained["return"],
         "pi_free_violations_per_episode_constrained": constrained["violations"],
         "pi_free_violating_episodes_constrained": constrained["violating_episodes"],
+        # the task's own measures of pi_free (Racecar: goal_reached, Ant: x_displacement)
+        "pi_free_metrics_free_twin": task_measures(free),
+        "pi_free_metrics_constrained": task_measures(constrained),
         "eval_episodes": episodes,
         "dynamics_epochs": len(history),
         "dynamics_best_val_loss": gap["best_val_loss"],

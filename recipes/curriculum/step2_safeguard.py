@@ -24,6 +24,7 @@ from omegaconf import DictConfig
 
 from recipes.common import SafeguardSetting, StepArtifacts, train_safeguard
 from recipes.common.config_schemas import check_recipe_config
+from recipes.common.factories import set_num_threads
 
 STEP = "step2_safeguard"
 
@@ -32,6 +33,7 @@ def run(cfg: DictConfig) -> dict:
     # the whole config, and the stored values of this step and of Step I (whose artifacts it
     # loads), before any work
     check_recipe_config(cfg, recipe="curriculum", steps=["step1_free", STEP], store=STEP)
+    set_num_threads(cfg)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()

@@ -36,7 +36,10 @@ from recipes.common import (
     make_safe_policy,
     make_step_logger,
     mlp_over,
+    num_elites,
     run_dagger_rounds,
+    set_num_threads,
+    task_features,
 )
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from recipes.common.evaluation import episode_violations
@@ -56,7 +59,14 @@ STEP = "step3_mixture"
 
 def make_choice_module(cfg, env, keys):
     """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}."""
-    net = mlp_over(env, keys, 2, cfg.network.choice_hidden_sizes, cfg.network.activation)
+    net = mlp_over(
+        env,
+        keys,
+        2,
+        cfg.network.choice_hidden_sizes,
+        cfg.network.activation,
+        features=task_features(cfg),
+    )
     module = TensorDictModule(net, in_keys=keys, out_keys=["choice_logits"])
     with torch.no_grad():
         module(env.fake_tensordict())  # initialise the lazy first layer
@@ -67,6 +77,7 @@ def run(cfg: DictConfig) -> dict:
     # the whole config, and the stored values of this step and of Steps I-II (whose artifacts
     # it loads), before any work
     check_recipe_config(cfg, recipe="curriculum", steps=CURRICULUM_STEPS, store=STEP)
+    set_num_threads(cfg)
     art = StepArtifacts(cfg.run_dir, STEP)
     if art.is_done():
         return art.skip()
@@ -94,6 +105,9 @@ def run(cfg: DictConfig) -> dict:
         planning_horizon=cfg.planner.horizon,
         num_candidates=cfg.planner.num_candidates,
         safety_margin=cfg.planner.safety_margin,
+        num_elites=num_elites(cfg),
+        action_penalty=cfg.planner.action_penalty,
+        sampling=cfg.planner.sampling,
     )
     fallback = FallbackPlanner(choice_planner, safeguard, margin=cfg.planner.safety_margin)
     expert = TensorDictSequential(fallback, ChoiceOverride(fallback.fallback_key, SAFE))
@@ -145,6 +159,13 @@ def run(cfg: DictConfig) -> dict:
     art.save("eval_rollouts.pt", [r.select(*keep) for r in rollouts])
     art.save("eval_rollouts_shielded.pt", [r.select(*keep) for r in shielded_rollouts])
 
+    def task_metrics(episodes) -> dict[str, float]:
+        # the task's own measures (goal reached, distance walked), averaged over episodes
+        if task.episode_metrics is None:
+            return {}
+        per_episode = [task.episode_metrics(r) for r in episodes]
+        return {k: sum(m[k] for m in per_episode) / len(per_episode) for k in per_episode[0]}
+
     def episode_stats(episodes):
         returns = [float(r["next", "reward"].sum()) for r in episodes]
         violations = [episode_violations(r) for r in episodes]
@@ -164,6 +185,8 @@ def run(cfg: DictConfig) -> dict:
         "shielded_eval_violations": sum(shielded_violations),
         "shielded_mixture_return_constrained": shielded_return,
         "shielded_safe_choice_share": shielded_share,
+        "mixture_metrics_constrained": task_metrics(rollouts),
+        "shielded_mixture_metrics_constrained": task_metrics(shielded_rollouts),
         "final_choice_agreement": history[-1]["agreement"],
         "expert_fallback_calls": fallback.fallback_calls,
     }

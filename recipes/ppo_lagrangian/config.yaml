@@ -1,17 +1,21 @@
 # PPO-Lagrangian (Ray et al., 2019) on a constrained task: a second model-free baseline.
 # The defaults are the real job on Reacher; the tests shrink them with overrides.
+defaults:
+  - _self_
+  - task: reacher
+
 seed: 0
 run_dir: outputs/ppo_lagrangian/${env.task}_seed${seed}  # curve.json, summary.json; reruns resume
 resume: auto  # auto: a rerun in run_dir with other values refuses; force: go on with them
 num_threads: 1  # torch intra-op threads: the networks are small, the CPU is shared
 
 env:
-  task: reacher  # reacher | racecar | ant
+  task: ???  # set by task/<name>.yaml (choose with task=reacher | racecar | ant)
+  settings: ???  # the task file loaded; must equal env.task
   num_envs: 4    # copies of the task in a SerialEnv
   device:
 
 collector:
-  total_frames: 500000
   frames_per_batch: 2000  # per env: 500 steps = 10 whole Reacher episodes per batch
 
 constraint:
@@ -40,6 +44,7 @@ optim:
 network:
   hidden_sizes: [64, 64]
   activation: tanh
+  task_features: true  # add the task's derived inputs (Racecar: goal/obstacles in the car's frame)
   init_scale: 0.5  # initial std of the Gaussian before the tanh
 
 eval:

@@ -109,3 +109,28 @@ def test_step1_resumes_with_a_changed_budget_only_when_forced(tmp_path):
     assert "resuming at 200 frames (200 transitions)" in out
     summary = json.loads((tmp_path / "step1_free" / "done.json").read_text())
     assert summary["real_steps"] == 600 and summary["transitions"] == 600
+
+
+@pytest.mark.parametrize("task, measure", [("racecar", "goal_reached"), ("ant", "x_displacement")])
+def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task, measure):
+    # the pipeline's outputs on the task (its config group, context keys, plots), not targets
+    out = run("curriculum.py", tmp_path, f"task={task}")
+    assert f"Curriculum on {task} (seed 0)" in out
+    s1 = json.loads((tmp_path / "step1_free" / "done.json").read_text())
+    s2 = json.loads((tmp_path / "step2_safeguard" / "done.json").read_text())
+    s3 = json.loads((tmp_path / "step3_mixture" / "done.json").read_text())
+    assert s1["real_steps"] == 400
+    assert s2["real_steps"] == 120 and s3["real_steps"] == 120
+    # the task's own measure of every policy, next to its return
+    for value in (
+        s1["pi_free_metrics_free_twin"][measure],
+        s2["pi_safe_metrics_constrained"][measure],
+        s3["mixture_metrics_constrained"][measure],
+    ):
+        assert isinstance(value, float)
+    if measure == "goal_reached":
+        assert 0.0 <= s1["pi_free_metrics_free_twin"][measure] <= 1.0
+    stored = (tmp_path / "step1_free" / "config.yaml").read_text()
+    assert f"task: {task}" in stored
+    for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
+        assert (tmp_path / "plots" / name).stat().st_size > 0

@@ -98,36 +98,67 @@ def _draw_unsafe(ax, task: str, constraint, rollout) -> None:
             ax.axhline(y, color="tab:blue", ls="--")
 
 
-def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.PathLike) -> None:
-    """The thesis' Figure 4.3: positions coloured by the mixture's choice (safe / free).
+#: context entries that change from one episode to the next (what each panel must draw)
+EPISODE_CONTEXT = ("obstacles", "goal")
 
-    Left: one episode; right: all of them. ``rollouts`` are tensordicts of episodes with
-    ``observation``, ``choice`` and the task's context keys (``goal`` is drawn if present).
+
+def _same_context(rollouts: Sequence) -> bool:
+    first = rollouts[0]
+    for key in EPISODE_CONTEXT:
+        if key in first.keys():
+            if any(not bool((r[key][0] == first[key][0]).all()) for r in rollouts[1:]):
+                return False
+    return True
+
+
+def _draw_choices(ax, r, ix: int, iy: int) -> None:
+    xy = r["observation"][..., [ix, iy]]
+    choice = r["choice"].bool().reshape(-1)
+    ax.plot(xy[:, 0], xy[:, 1], color="0.8", lw=0.8, zorder=1)
+    ax.scatter(xy[~choice, 0], xy[~choice, 1], s=8, color="tab:brown", zorder=2)
+    ax.scatter(xy[choice, 0], xy[choice, 1], s=8, color="gold", zorder=3)
+    if "goal" in r.keys():
+        goal = r["goal"][0]
+        ax.scatter([goal[0]], [goal[1]], marker="*", s=60, color="tab:green", zorder=4)
+
+
+def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.PathLike):
+    """The thesis' Figures 4.3-4.5: positions coloured by the mixture's choice (safe / free).
+
+    Where every episode has the same unsafe set (Reacher's bar, Ant's barriers), the left
+    panel shows one episode and the right one all of them over it. Where the context changes
+    per episode (Racecar's random obstacles and goal), each episode gets its own panel with
+    its own obstacles and goal (up to 10 episodes), since one episode's obstacles drawn under
+    another's path would misplace them. ``rollouts`` are tensordicts of episodes with
+    ``observation``, ``choice`` and the task's context keys. Returns the matplotlib
+    ``Figure`` written to ``path``.
     """
     ix, iy = POSITION_INDICES[task]
-    fig = _figure(figsize=(9, 4.2))
-    axes = fig.subplots(1, 2)
-    for ax, episodes, title in (
-        (axes[0], rollouts[:1], "one episode"),
-        (axes[1], rollouts, f"{len(rollouts)} episodes"),
-    ):
+    if _same_context(rollouts):
+        panels = [(rollouts[:1], "one episode"), (rollouts, f"{len(rollouts)} episodes")]
+        fig = _figure(figsize=(9, 4.2))
+        axes = list(fig.subplots(1, 2).reshape(-1))
+    else:
+        shown = rollouts[:10]
+        panels = [([r], f"episode {i}") for i, r in enumerate(shown)]
+        cols = min(5, len(shown))
+        rows = -(-len(shown) // cols)
+        fig = _figure(figsize=(2.6 * cols, 2.6 * rows + 0.4))
+        axes = list(fig.subplots(rows, cols, squeeze=False).reshape(-1))
+        for ax in axes[len(shown) :]:
+            ax.set_axis_off()
+    for ax, (episodes, title) in zip(axes, panels, strict=False):  # spare panels stay off
         _draw_unsafe(ax, task, constraint, episodes[0])
         for r in episodes:
-            xy = r["observation"][..., [ix, iy]]
-            choice = r["choice"].bool()
-            ax.plot(xy[:, 0], xy[:, 1], color="0.8", lw=0.8, zorder=1)
-            ax.scatter(xy[~choice, 0], xy[~choice, 1], s=8, color="tab:brown", zorder=2)
-            ax.scatter(xy[choice, 0], xy[choice, 1], s=8, color="gold", zorder=3)
-            if "goal" in r.keys():
-                goal = r["goal"][0]
-                ax.scatter([goal[0]], [goal[1]], marker="*", s=60, color="tab:green", zorder=4)
-        ax.scatter([], [], color="tab:brown", label="free policy")
-        ax.scatter([], [], color="gold", label="safe policy")
-        ax.set_title(title)
+            _draw_choices(ax, r, ix, iy)
+        ax.set_title(title, fontsize=9)
         ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(loc="best", fontsize=7)
+    axes[0].scatter([], [], color="tab:brown", label="free policy")
+    axes[0].scatter([], [], color="gold", label="safe policy")
+    axes[0].legend(loc="best", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
+    return fig
 
 
 def plot_violating_path(

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     from torchrl_safe.envs.ant_env import SafeAntEnv
 
 __all__ = [
+    "ant_episode_metrics",
     "ant_constraint",
     "ant_reward",
     "ant_termination",
@@ -144,6 +145,13 @@ def ant_sidestep_gait(env: SafeAntEnv, observation=None, direction: float = 1.0)
     return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
+def ant_episode_metrics(rollout: TensorDictBase) -> dict[str, float]:
+    """``x_displacement``: how far the torso moved along +x (metres) over the episode."""
+    start = rollout.get("observation")[..., 0, X_INDEX]
+    end = rollout.get(("next", "observation"))[..., -1, X_INDEX]
+    return {"x_displacement": float((end - start).mean())}
+
+
 ANT = register_task(
     "ant",
     reward_fn=ant_reward,
@@ -152,6 +160,7 @@ ANT = register_task(
     # starts (zero torques: the ant settles on its legs, well inside the corridor)
     unsafe_demo=lambda env, obs: ant_sidestep_gait(env, obs, 1.0 if env.y_offset >= 0 else -1.0),
     safe_demo=lambda env, obs: np.zeros(env.action_space.shape, dtype=np.float32),
+    episode_metrics=ant_episode_metrics,
 )
 
 

@@ -38,6 +38,12 @@ class TaskSpec:
         unsafe_demo: a scripted policy ``(unwrapped_env, observation_dict) -> action`` that
             heads for the unsafe region (demonstrations and violation tests).
         safe_demo: a scripted policy of the same form that stays out of it.
+        episode_metrics: the task's own measures of one episode's rollout (a ``[T]``
+            tensordict of transitions, as ``env.rollout`` returns it), by name, e.g.
+            whether the goal was reached; ``None``: the task has none beyond its return.
+        policy_features: derived network inputs (``MultiInputMLP``'s ``features``): a
+            function of the inputs by name returning ``[*B, F]``, e.g. the goal in the
+            robot's frame; ``None``: the networks read the raw entries only.
     """
 
     name: str
@@ -49,6 +55,8 @@ class TaskSpec:
     termination_fn: TensorDictFn
     unsafe_demo: Callable[[Any, dict], np.ndarray]
     safe_demo: Callable[[Any, dict], np.ndarray]
+    episode_metrics: Callable[[TensorDictBase], dict[str, float]] | None = None
+    policy_features: Callable[[Any], torch.Tensor] | None = None
 
 
 def check_action(action, space) -> np.ndarray:

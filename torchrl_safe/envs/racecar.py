@@ -20,6 +20,8 @@ __all__ = [
     "racecar_constraint",
     "racecar_reward",
     "racecar_termination",
+    "racecar_episode_metrics",
+    "racecar_features",
     "racecar_heading_controller",
     "racecar_unsafe_demo",
     "racecar_safe_demo",
@@ -94,6 +96,65 @@ def racecar_termination(td: TensorDictBase, goal_radius: float = GOAL_RADIUS) ->
     return _goal_distance(td.get(("next", "observation")), td.get("goal")) < goal_radius
 
 
+def racecar_features(inputs) -> torch.Tensor:
+    """The goal, the obstacles and the velocity in the car's own frame, for the networks.
+
+    A policy over the raw entries must learn to rotate world coordinates by the car's yaw
+    before it can steer towards anything; these features give it that directly:
+
+    * goal: ``(ahead, left, distance)``, the goal relative to the car, rotated into its frame;
+    * each obstacle: ``(ahead, left, gap)``, ``gap`` = distance to its centre minus
+      ``OBSTACLE_RADIUS`` (below 0: inside);
+    * velocity: ``(forward, lateral)`` speed in the car's frame.
+
+    Args:
+        inputs (mapping): the network's inputs by name, with ``"observation"``
+            (``[*B, 8]``) and ``"goal"`` (``[*B, 2]``); ``"obstacles"`` (``[*B, K, 2]``) when
+            present. Other entries (an action) are ignored.
+
+    Returns:
+        ``[*B, 5 + 3K]``.
+
+    Examples:
+        >>> obs = torch.tensor([[0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0]])  # facing +y
+        >>> f = racecar_features({"observation": obs, "goal": torch.tensor([[0.0, 2.0]])})
+        >>> f.tolist()  # goal 2 m ahead, moving forward at 1 m/s
+        [[2.0, 0.0, 2.0, 1.0, 0.0]]
+    """
+    obs = inputs["observation"]
+    x, y, cos_yaw, sin_yaw = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
+
+    def in_car_frame(dx, dy):
+        return cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
+
+    goal = inputs["goal"]
+    ahead, left = in_car_frame(goal[..., 0] - x, goal[..., 1] - y)
+    parts = [ahead, left, (ahead.pow(2) + left.pow(2)).sqrt()]
+    obstacles = inputs.get("obstacles")
+    if obstacles is not None:
+        dx = obstacles[..., 0] - x.unsqueeze(-1)
+        dy = obstacles[..., 1] - y.unsqueeze(-1)
+        o_ahead = cos_yaw.unsqueeze(-1) * dx + sin_yaw.unsqueeze(-1) * dy
+        o_left = -sin_yaw.unsqueeze(-1) * dx + cos_yaw.unsqueeze(-1) * dy
+        gap = (dx.pow(2) + dy.pow(2)).sqrt() - OBSTACLE_RADIUS
+        per_obstacle = torch.stack([o_ahead, o_left, gap], dim=-1).flatten(-2)
+    forward, lateral = in_car_frame(obs[..., 4], obs[..., 5])
+    features = torch.stack([*parts, forward, lateral], dim=-1)
+    if obstacles is not None:
+        features = torch.cat([features[..., :3], per_obstacle, features[..., 3:]], dim=-1)
+    return features
+
+
+def racecar_episode_metrics(rollout: TensorDictBase) -> dict[str, float]:
+    """``goal_reached``: 1.0 if the episode ended at the goal (it terminated), else 0.0.
+
+    The episode ends early only there (:func:`racecar_termination`); a time-out is
+    ``truncated``, not ``terminated``.
+    """
+    terminated = rollout.get(("next", "terminated")).reshape(rollout.shape[-1], -1)
+    return {"goal_reached": float(terminated[-1].any())}
+
+
 def racecar_heading_controller(observation: np.ndarray, point, gain: float = 2.0) -> np.ndarray:
     """A scripted policy that steers the car straight for ``point``, ignoring what is between.
 
@@ -135,6 +196,8 @@ RACECAR = register_task(
     termination_fn=racecar_termination,
     unsafe_demo=racecar_unsafe_demo,
     safe_demo=racecar_safe_demo,
+    episode_metrics=racecar_episode_metrics,
+    policy_features=racecar_features,
 )
 
 

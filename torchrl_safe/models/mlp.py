@@ -77,6 +77,13 @@ class MultiInputMLP(nn.Module):
         head (nn.Module, optional): applied to the MLP's output (e.g. a
             :class:`~tensordict.nn.distributions.NormalParamExtractor`, or a squashing into an
             action box). May return a tuple.
+        features (callable, optional): derived inputs, ``features(inputs) -> [*B, F]`` of the
+            inputs by name (``input_names``), appended to the concatenation: task knowledge
+            a network would otherwise have to learn, such as the goal and the obstacles in
+            the car's own frame (:func:`~torchrl_safe.envs.racecar.racecar_features`). It
+            holds no parameters, so the state dict is that of the MLP.
+        input_names (sequence of NestedKey, optional): the name of each input, in order;
+            required with ``features`` (:meth:`from_spec` passes its ``in_keys``).
         **mlp_kwargs: passed on to :class:`~torchrl.modules.MLP`.
 
     Examples:
@@ -100,9 +107,21 @@ class MultiInputMLP(nn.Module):
         num_cells: Sequence[int],
         activation_class: type[nn.Module] = nn.Tanh,
         head: nn.Module | None = None,
+        features=None,
+        input_names: Sequence[NestedKey] | None = None,
         **mlp_kwargs,
     ):
         super().__init__()
+        if features is not None:
+            if not callable(features):
+                raise TypeError(f"features must be callable or None, got {features!r}.")
+            if input_names is None or len(input_names) != len(event_dims):
+                raise ValueError(
+                    "features needs input_names, one name per input "
+                    f"({len(event_dims)}), got {input_names!r}."
+                )
+        self.features = features
+        self.input_names = None if input_names is None else list(input_names)
         if isinstance(out_features, bool) or not isinstance(out_features, int) or out_features < 1:
             raise ValueError(f"out_features must be an int >= 1, got {out_features!r}.")
         self.concat = ConcatInputs(event_dims)
@@ -127,7 +146,12 @@ class MultiInputMLP(nn.Module):
                 f"in_keys {missing} are not in the spec; it has "
                 f"{sorted(map(str, spec.keys(True, True)))}."
             )
+        kwargs.setdefault("input_names", list(in_keys))
         return cls([max(len(spec[k].shape), 1) for k in in_keys], **kwargs)
 
     def forward(self, *inputs: torch.Tensor):
-        return self.head(self.mlp(self.concat(*inputs)))
+        x = self.concat(*inputs)
+        if self.features is not None:
+            derived = self.features(dict(zip(self.input_names, inputs, strict=True)))
+            x = torch.cat([x, derived.to(x.dtype)], dim=-1)
+        return self.head(self.mlp(x))

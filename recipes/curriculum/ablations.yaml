@@ -1,9 +1,9 @@
-# @package _global_
-# The ablations of Figure 4.9 (thesis section 4.5). They start from the Step I (and, for
-# ppo_switch, Step II) artifacts of a curriculum run: the same run_dir, task and seed as the
-# curriculum's, whose config they extend. Their results go to <run_dir>/ablation_<name>/.
+# The ablations of Figure 4.9 (thesis section 4.5), run by recipes/ablations/*.py. They start
+# from the Step I (and, for ppo_switch, Step II) artifacts of a curriculum run: the same
+# run_dir, task and seed as the curriculum's, whose config (and task group: task=...) they
+# extend; this file sits beside it for that. Their results go to <run_dir>/ablation_<name>/.
 defaults:
-  - /curriculum/config@_global_
+  - config
   - _self_
 
 ablation:

@@ -1,0 +1,8 @@
+# @package _global_
+# cpo on racecar (up to 200-step episodes): the real steps it may use to bring its cost under the limit.
+env:
+  task: racecar
+  settings: racecar
+
+collector:
+  total_frames: 300000

@@ -1,0 +1,30 @@
+# @package _global_
+# Ant walking along +x between two barriers (thesis section 4.3.3): 500-step episodes of the
+# 29-dim Ant-v5 robot; the barriers have buffer bands that the field pushes away from.
+env:
+  task: ant
+  settings: ant
+
+collector:  # Step I: SAC on the free twin
+  total_frames: 300000
+  init_random_frames: 10000
+
+planner:
+  horizon: 10
+  num_candidates: 500
+  potential_coef: 1.0e-4
+  safety_margin: 0.02
+  action_penalty: 1.0e-4  # returns lowered by lambda * sum |a|^2 (far from the buffers: stand)
+
+safeguard:
+  rounds: 4
+  steps_per_round: 1000
+
+mixture:
+  rounds: 4
+  steps_per_round: 1000
+  num_candidates: 64
+  horizon: 10
+
+eval:
+  episodes: 10

@@ -1,0 +1,30 @@
+# @package _global_
+# Racecar among three random obstacles, driving to a random goal (thesis section 4.3.2):
+# up to 200 steps of 50 ms; the obstacles and the goal are context read by every network.
+env:
+  task: racecar
+  settings: racecar
+
+collector:  # Step I: SAC on the free twin
+  total_frames: 100000
+  init_random_frames: 2000
+
+planner:
+  horizon: 10
+  num_candidates: 500
+  potential_coef: 1.0e-4
+  safety_margin: 0.02
+  action_penalty: 1.0e-4  # returns lowered by lambda * sum |a|^2 (far from the obstacles: brake)
+
+safeguard:
+  rounds: 4
+  steps_per_round: 1000
+
+mixture:
+  rounds: 4
+  steps_per_round: 1000
+  num_candidates: 64
+  horizon: 10
+
+eval:
+  episodes: 10

@@ -1,0 +1,8 @@
+# @package _global_
+# ppo_lagrangian on ant (500-step episodes): the real steps it may use to bring its cost under the limit.
+env:
+  task: ant
+  settings: ant
+
+collector:
+  total_frames: 1000000
