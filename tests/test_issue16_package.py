@@ -107,12 +107,14 @@ def assert_plan_finite(td):
     assert torch.isfinite(td["action"]).all()
 
 
+# the finite-plan tests reason about uniformly drawn candidates (the planner's sampling
+# before the colored default), e.g. that the best finite first action is above 0.5
 class TestFinitePlans:
     @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
     def test_random_shooting_never_picks_a_non_finite_state(self, bad):
         torch.manual_seed(0)
         planner = RandomShootingPlanner(
-            model_env(BrokenModel(bad)), planning_horizon=3, num_candidates=64
+            model_env(BrokenModel(bad)), planning_horizon=3, num_candidates=64, sampling="uniform"
         )
         td = planner(start())
         assert_plan_finite(td)
@@ -127,6 +129,7 @@ class TestFinitePlans:
             planning_horizon=3,
             num_candidates=64,
             safety_margin=0.0,
+            sampling="uniform",
         )
         td = planner(start())
         assert_plan_finite(td)
@@ -149,7 +152,9 @@ class TestFinitePlans:
                 PotentialFieldReward(1e-3, mode="add", allow_nan=True),
             ),
         )
-        planner = RandomShootingPlanner(env, planning_horizon=3, num_candidates=64)
+        planner = RandomShootingPlanner(
+            env, planning_horizon=3, num_candidates=64, sampling="uniform"
+        )
         assert_plan_finite(planner(start()))
         strict = TransformedEnv(
             LearnedModelEnv(
@@ -161,13 +166,19 @@ class TestFinitePlans:
             ConstraintDistance(module),
         )
         with pytest.raises(ValueError, match="NaN"):
-            RandomShootingPlanner(strict, planning_horizon=3, num_candidates=64)(start())
+            RandomShootingPlanner(
+                strict, planning_horizon=3, num_candidates=64, sampling="uniform"
+            )(start())
 
     def test_ensemble_member_breaking_rejects_the_candidate(self):
         torch.manual_seed(0)
         model = BrokenModel(float("inf"), ensemble_size=2, members=[1])
         planner = RandomShootingPlanner(
-            model_env(model), planning_horizon=3, num_candidates=32, ensemble_members=2
+            model_env(model),
+            planning_horizon=3,
+            num_candidates=32,
+            ensemble_members=2,
+            sampling="uniform",
         )
         assert_plan_finite(planner(start()))
 
@@ -176,6 +187,7 @@ class TestFinitePlans:
             model_env(BrokenModel(float("nan"), everywhere=True)),
             planning_horizon=3,
             num_candidates=16,
+            sampling="uniform",
         )
         with pytest.raises(NonFinitePlanError, match=r"RandomShootingPlanner.*all 16 candidate"):
             planner(start())
@@ -226,7 +238,7 @@ class TestFinitePlans:
         # with every prediction finite, the plan is that of the plain argmax of the returns
         torch.manual_seed(3)
         planner = RandomShootingPlanner(
-            model_env(BrokenModel(0.0)), planning_horizon=2, num_candidates=20
+            model_env(BrokenModel(0.0)), planning_horizon=2, num_candidates=20, sampling="uniform"
         )
         torch.manual_seed(3)
         sequences = planner.action_spec.rand(torch.Size((20, 2)))
