@@ -141,6 +141,7 @@ CURRICULUM = Schema(
         "mixture.horizon": COUNT,
         "mixture.safety_weight": NON_NEGATIVE,
         "mixture.safe_class_weight": POSITIVE,
+        "mixture.safe_threshold": real(0, 1, low_open=True, high_open=True),
         "mixture.beta": UNIT,
         "mixture.epochs": COUNT,
         "eval.checkpoint_every": COUNT,

@@ -64,6 +64,7 @@ safeguard:  # Step II: DAgger into pi_safe
 mixture:  # Step III: choice imitation
   safety_weight: 1.0  # reward = task_reward + weight * potential field
   safe_class_weight: 5.0  # weight of the (rare) SAFE labels in the choice imitation loss
+  safe_threshold: 0.5  # choose pi_safe where p(SAFE) > this (0.5: the argmax, the thesis)
   beta: 0.5
   epochs: 20
 

@@ -89,7 +89,13 @@ def run(cfg: DictConfig) -> dict:
     pi_safe.load_state_dict(step2.load("pi_safe.pt"))
     model_env = make_model_env(cfg, model, real_env, mode="add", weight=cfg.mixture.safety_weight)
     choice = make_choice_module(cfg, real_env, keys)
-    mixture = MixtureActor(choice, [pi_free, pi_safe], mode="argmax")
+    mixture = MixtureActor(
+        choice,
+        [pi_free, pi_safe],
+        mode="argmax",
+        prefer=SAFE,
+        prefer_threshold=cfg.mixture.safe_threshold,
+    )
     choice_planner = ChoicePlanner(
         model_env,
         [pi_free, pi_safe],

@@ -275,3 +275,30 @@ def test_ppo_over_choices_uses_get_dist():
     sum(v for k, v in out.items() if k.startswith("loss_")).backward()
     assert choice.module.weight.grad.abs().sum() > 0
     assert all(p.grad is None for p in actor.policies.parameters())
+
+
+def test_prefer_switches_to_the_preferred_policy_above_its_threshold():
+    # logits giving p(SAFE) = 0.3: the argmax is FREE; with prefer=1 and threshold 0.2, SAFE
+    logit = torch.log(torch.tensor(0.3 / 0.7))
+    choice = TensorDictModule(
+        lambda obs: torch.stack([torch.zeros(obs.shape[0]), logit.expand(obs.shape[0])], -1),
+        in_keys=["observation"],
+        out_keys=["choice_logits"],
+    )
+    free = TensorDictModule(lambda o: torch.zeros(o.shape[0], 1), ["observation"], ["action"])
+    safe = TensorDictModule(lambda o: torch.ones(o.shape[0], 1), ["observation"], ["action"])
+    td = TensorDict({"observation": torch.zeros(4, 3)}, [4])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        argmax = MixtureActor(choice, [free, safe])(td.clone())
+        low = MixtureActor(choice, [free, safe], prefer=1, prefer_threshold=0.2)(td.clone())
+        high = MixtureActor(choice, [free, safe], prefer=1, prefer_threshold=0.4)(td.clone())
+    assert (argmax["choice"] == 0).all() and (high["choice"] == 0).all()
+    assert (low["choice"] == 1).all() and (low["action"] == 1).all()
+
+
+@pytest.mark.parametrize("bad", [{"prefer": 2}, {"prefer": True}, {"prefer_threshold": 1.0}])
+def test_prefer_arguments_are_checked(bad):
+    choice = TensorDictModule(nn.Linear(3, 2), ["observation"], ["choice_logits"])
+    free = TensorDictModule(nn.Linear(3, 1), ["observation"], ["action"])
+    with pytest.raises(ValueError, match="prefer"):
+        MixtureActor(choice, [free, free], **bad)

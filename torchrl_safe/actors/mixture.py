@@ -112,6 +112,12 @@ class MixtureActor(TensorDictModuleBase):
             The parameters are shared, not copied: a sub-policy used elsewhere is frozen there
             too.
         return_log_prob (bool): also write ``log_prob_key``. Default ``False``.
+        prefer (int, optional): a policy to choose, in the deterministic (argmax) choice,
+            wherever its probability exceeds ``prefer_threshold``, whatever the argmax says:
+            with ``prefer=SAFE`` and a threshold below 0.5 the mixture switches to pi_safe
+            on weaker evidence, trading return for fewer missed switches. Default ``None``
+            (the argmax, the thesis' rule). Sampling (``mode="sample"``) is not affected.
+        prefer_threshold (float): in ``(0, 1)``. Default 0.5.
         logits_key, probs_key, choice_key, action_key, log_prob_key (NestedKey): the entries'
             names. Defaults ``"choice_logits"``, ``"choice_probs"``, ``"choice"``,
             ``"action"``, ``"choice_log_prob"``.
@@ -151,6 +157,8 @@ class MixtureActor(TensorDictModuleBase):
         evaluate: str = "all",
         freeze_subpolicies: bool = True,
         return_log_prob: bool = False,
+        prefer: int | None = None,
+        prefer_threshold: float = 0.5,
         logits_key: NestedKey = "choice_logits",
         probs_key: NestedKey = "choice_probs",
         choice_key: NestedKey = "choice",
@@ -185,9 +193,24 @@ class MixtureActor(TensorDictModuleBase):
         ):
             if not isinstance(value, bool):
                 raise TypeError(f"{name}: {flag} must be a bool, got {value!r}.")
+        if prefer is not None and (
+            isinstance(prefer, bool)
+            or not isinstance(prefer, int)
+            or not 0 <= prefer < len(policies)
+        ):
+            raise ValueError(
+                f"{name}: prefer must be None or a policy index in [0, {len(policies)}), "
+                f"got {prefer!r}."
+            )
+        if not (isinstance(prefer_threshold, (int, float)) and 0.0 < prefer_threshold < 1.0):
+            raise ValueError(
+                f"{name}: prefer_threshold must be a float in (0, 1), got {prefer_threshold!r}."
+            )
         super().__init__()
         self.choice_module = choice_module
         self.policies = nn.ModuleList(policies)
+        self.prefer = prefer
+        self.prefer_threshold = float(prefer_threshold)
         self.mode = mode
         self.evaluate = evaluate
         self.return_log_prob = return_log_prob
@@ -280,6 +303,11 @@ class MixtureActor(TensorDictModuleBase):
         logits = self.choice_logits(tensordict)
         if self._deterministic():
             choice = logits.argmax(-1)
+            if self.prefer is not None:
+                # a cost-sensitive decision: the preferred policy wherever its probability
+                # exceeds the threshold (0.5 with two policies is the argmax)
+                preferred = logits.softmax(-1)[..., self.prefer] > self.prefer_threshold
+                choice = torch.where(preferred, torch.full_like(choice, self.prefer), choice)
         else:
             choice = Categorical(logits=logits).sample()
         if self.evaluate == "chosen" and tensordict.numel() > 0:
