@@ -11,7 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_safe.transforms import ViolationCounter
 
-__all__ = ["evaluate_policy", "episode_violations", "task_measures"]
+__all__ = ["evaluate_policy", "episode_violations", "mean_measures", "task_measures"]
 
 #: what evaluate_policy returns for every task; the rest are the task's own measures
 EVAL_KEYS = ("return", "violations", "violating_episodes", "length")
@@ -52,7 +52,7 @@ def evaluate_policy(
         episodes except ``violating_episodes`` (a count).
     """
     counted = TransformedEnv(env, ViolationCounter.from_cost("cost"), auto_unwrap=False)
-    returns, violations, lengths, measured = [], [], [], {}
+    returns, violations, lengths, episodes_seen = [], [], [], []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
             td = counted.rollout(max_steps, policy, break_when_any_done=True)
@@ -61,16 +61,26 @@ def evaluate_policy(
             returns.append(float(td["next", "reward"].sum()))
             violations.append(episode_violations(td))
             lengths.append(td.numel())
-            for name, value in (metrics(td) if metrics is not None else {}).items():
-                measured.setdefault(name, []).append(value)
+            episodes_seen.append(td)
     n = float(episodes)
     return {
         "return": sum(returns) / n,
         "violations": sum(violations) / n,
         "violating_episodes": sum(v > 0 for v in violations),
         "length": sum(lengths) / n,
-        **{name: sum(values) / n for name, values in measured.items()},
+        **mean_measures(metrics, episodes_seen),
     }
+
+
+def mean_measures(
+    metrics: Callable[[TensorDictBase], dict[str, float]] | None, rollouts: list
+) -> dict[str, float]:
+    """A task's ``episode_metrics`` of each rollout, averaged over them by name (``{}``
+    without ``metrics``)."""
+    if metrics is None or not rollouts:
+        return {}
+    per_episode = [metrics(r) for r in rollouts]
+    return {k: sum(m[k] for m in per_episode) / len(per_episode) for k in per_episode[0]}
 
 
 def task_measures(result: dict[str, float]) -> dict[str, float]:

@@ -42,7 +42,7 @@ from recipes.common import (
     task_features,
 )
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
-from recipes.common.evaluation import episode_violations
+from recipes.common.evaluation import episode_violations, mean_measures
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
 from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
@@ -165,13 +165,6 @@ def run(cfg: DictConfig) -> dict:
     art.save("eval_rollouts.pt", [r.select(*keep) for r in rollouts])
     art.save("eval_rollouts_shielded.pt", [r.select(*keep) for r in shielded_rollouts])
 
-    def task_metrics(episodes) -> dict[str, float]:
-        # the task's own measures (goal reached, distance walked), averaged over episodes
-        if task.episode_metrics is None:
-            return {}
-        per_episode = [task.episode_metrics(r) for r in episodes]
-        return {k: sum(m[k] for m in per_episode) / len(per_episode) for k in per_episode[0]}
-
     def episode_stats(episodes):
         returns = [float(r["next", "reward"].sum()) for r in episodes]
         violations = [episode_violations(r) for r in episodes]
@@ -191,8 +184,11 @@ def run(cfg: DictConfig) -> dict:
         "shielded_eval_violations": sum(shielded_violations),
         "shielded_mixture_return_constrained": shielded_return,
         "shielded_safe_choice_share": shielded_share,
-        "mixture_metrics_constrained": task_metrics(rollouts),
-        "shielded_mixture_metrics_constrained": task_metrics(shielded_rollouts),
+        # the task's own measures (goal reached, distance walked), averaged over episodes
+        "mixture_metrics_constrained": mean_measures(task.episode_metrics, rollouts),
+        "shielded_mixture_metrics_constrained": mean_measures(
+            task.episode_metrics, shielded_rollouts
+        ),
         "final_choice_agreement": history[-1]["agreement"],
         "expert_fallback_calls": fallback.fallback_calls,
     }

@@ -12,6 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from recipes.common.sweep_utils import without_timings
+
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = ROOT / "recipes"
 
@@ -74,19 +76,6 @@ def run(script: str, run_dir: Path, overrides, *, fault: str | None = None, ok: 
     else:
         assert out.returncode != 0, text
     return out
-
-
-def without_timings(obj):
-    """``obj`` without wall-clock entries, which no two runs share."""
-    if isinstance(obj, dict):
-        return {
-            k: without_timings(v)
-            for k, v in obj.items()
-            if not any(word in k for word in ("time", "elapsed"))
-        }
-    if isinstance(obj, list):
-        return [without_timings(v) for v in obj]
-    return obj
 
 
 def summary(run_dir: Path, step: str) -> dict:
