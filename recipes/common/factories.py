@@ -259,11 +259,13 @@ def make_sac_loss(
     alpha_init: float = 1.0,
     *,
     fixed_alpha: bool = False,
+    target_entropy: float | str = "auto",
 ):
     """TorchRL's :class:`~torchrl.objectives.SACLoss` with two Q nets and its soft updater.
 
     ``fixed_alpha`` keeps the temperature at ``alpha_init`` (a high-entropy explorer) instead
-    of tuning it towards the target entropy.
+    of tuning it towards ``target_entropy`` (TorchRL's ``"auto"``: minus the action's size;
+    ``None`` counts as ``"auto"``).
     """
     loss = SACLoss(
         actor_network=actor,
@@ -274,6 +276,7 @@ def make_sac_loss(
         delay_qvalue=True,
         alpha_init=alpha_init,
         fixed_alpha=fixed_alpha,
+        target_entropy="auto" if target_entropy is None else target_entropy,
     )
     loss.make_value_estimator(gamma=gamma)
     return loss, SoftUpdate(loss, eps=polyak)

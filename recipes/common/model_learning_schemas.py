@@ -293,6 +293,7 @@ MODEL_LEARNING_SCHEMAS["mbpo"] = Schema(
         "sac.lr": POSITIVE,
         "sac.target_update_polyak": UNIT,
         "sac.alpha_init": POSITIVE,
+        "sac.target_entropy": optional(real()),
         "eval.episodes": COUNT,
         "eval.horizon": COUNT,
     },

@@ -105,7 +105,12 @@ def run(cfg: DictConfig) -> dict:
     eval_env = make_locomotion_env(env_id, seed=derive_seed(cfg.seed, "eval"))
     actor, qvalue = make_sac_agent(env, cfg.sac.hidden_sizes, cfg.sac.activation)
     loss, target_updater = make_sac_loss(
-        actor, qvalue, cfg.sac.gamma, cfg.sac.target_update_polyak, cfg.sac.alpha_init
+        actor,
+        qvalue,
+        cfg.sac.gamma,
+        cfg.sac.target_update_polyak,
+        cfg.sac.alpha_init,
+        target_entropy=cfg.sac.target_entropy,
     )
     optimizer = make_sac_optimizer(loss, cfg.sac.lr)
     model, trainer = make_model(cfg, env)

@@ -11,8 +11,8 @@ env:
   env_id: HalfCheetah-v5  # HalfCheetah-v5 | Swimmer-v5 | Hopper-v5
 
 collector:
-  total_steps: 8000       # real env steps in all (sized for ~45 min on a shared 2-core CPU)
-  init_random_steps: 2000  # uniformly random actions first (MBPO: 5000)
+  total_steps: 20000      # real env steps in all (about 55 min on one core here)
+  init_random_steps: 5000  # uniformly random actions first (MBPO's)
   steps_per_epoch: 1000   # an epoch: evaluation, curve point and checkpoint at its end (MBPO: 1000)
 
 model:  # the probabilistic ensemble
@@ -43,13 +43,15 @@ rollout:
 sac:
   hidden_sizes: [256, 256]
   activation: relu
-  utd: 5                  # SAC updates per real step (MBPO's HalfCheetah: 40); ~70 ms each here
+  utd: 10                 # SAC updates per real step (MBPO's HalfCheetah: 40); ~18 ms each here
   batch_size: 256
   real_ratio: 0.05        # share of real rows in a minibatch (MBPO: 0.05)
   gamma: 0.99
   lr: 3.0e-4
   target_update_polyak: 0.995
   alpha_init: 1.0
+  target_entropy: -3      # the temperature's entropy target (MBPO's HalfCheetah); empty:
+                          # TorchRL's -|A| (-6 here)
 
 eval:
   episodes: 1             # deterministic real episodes at every epoch's end

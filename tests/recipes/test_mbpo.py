@@ -32,6 +32,7 @@ TINY = [
     "sac.hidden_sizes=[16]",
     "sac.utd=1",
     "sac.batch_size=20",
+    "sac.target_entropy=-1.0",
     "eval.horizon=30",
 ]
 TIMERS = ("env_s", "model_s", "rollout_s", "sac_s", "eval_s", "checkpoint_s")
@@ -97,9 +98,10 @@ def test_interrupted_run_resumes_and_equals_an_uninterrupted_one(tmp_path):
     [
         ("env.env_id=HalfCheetah-v4", "env.env_id"),
         ("sac.real_ratio=1.5", "sac.real_ratio"),
+        ("sac.target_entropy=low", "sac.target_entropy"),
         ("rollout.horizon_schedule=[5,2,1,4]", "rollout.horizon_schedule"),
-        ("collector.steps_per_epoch=300", "collector.total_steps"),  # 8,000 % 300 != 0
-        ("model.train_every=300", "collector.init_random_steps"),  # 2,000 % 300 != 0
+        ("collector.steps_per_epoch=300", "collector.total_steps"),  # 20,000 % 300 != 0
+        ("model.train_every=300", "collector.init_random_steps"),  # 5,000 % 300 != 0
         ("rollout.branch_every=300", "model.train_every"),  # 500 % 300 != 0
     ],
 )

@@ -4,8 +4,8 @@ seed: 0
 env:
   env_id: HalfCheetah-v5
 collector:
-  total_steps: 8000
-  init_random_steps: 2000
+  total_steps: 20000
+  init_random_steps: 5000
   steps_per_epoch: 1000
 model:
   hidden_sizes:
@@ -32,13 +32,14 @@ sac:
   - 256
   - 256
   activation: relu
-  utd: 5
+  utd: 10
   batch_size: 256
   real_ratio: 0.05
   gamma: 0.99
   lr: 0.0003
   target_update_polyak: 0.995
   alpha_init: 1.0
+  target_entropy: -3
 eval:
   episodes: 1
   horizon: 1000
