@@ -8,6 +8,10 @@ two are compared without their timings: they must be equal (a run is determinist
 seed). Prints the wall times, their ratio and the comparison. Run by hand:
 
     python benchmarks/sweep_grid.py --out /tmp/grid [--seeds 0 1 2] [--num-cpus 2]
+
+The phases' wall times are kept in ``<out>/timings.json`` as they end; ``--ray-only`` times
+the Ray sweep again against the serial phase already there (after removing ``<out>/ray``),
+e.g. when something else ran on the machine during the first sweep.
 """
 
 from __future__ import annotations
@@ -44,20 +48,13 @@ def timed(cmd: list[str], log: Path) -> float:
     return time.perf_counter() - start
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, required=True, help="an empty or new folder")
-    parser.add_argument("--task", default="reacher")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--num-cpus", type=int, default=2, help="the local Ray instance's")
-    parser.add_argument("--overrides", nargs="*", default=REDUCED)
-    args = parser.parse_args(argv)
-    out = args.out.resolve()
-    if out.exists() and any(out.iterdir()):
-        parser.error(f"--out {out} is not empty: the runs would resume instead of running")
-    out.mkdir(parents=True, exist_ok=True)
-    python = sys.executable
+def write_timings(out: Path, **seconds: float) -> None:
+    """The phases' wall times so far, in ``<out>/timings.json`` (kept if the run is cut)."""
+    (out / "timings.json").write_text(json.dumps(seconds, indent=1))
 
+
+def run_serial(args, out: Path, python: str) -> float:
+    """The recipe once per seed, in turn; returns the summed wall time."""
     serial = 0.0
     for seed in args.seeds:
         run_dir = out / "serial" / f"{args.task}_seed{seed}"
@@ -71,7 +68,34 @@ def main(argv=None):
         ]
         run_dir.mkdir(parents=True)
         serial += timed(cmd, run_dir / "serial.log")
+    return serial
 
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True, help="an empty or new folder")
+    parser.add_argument("--task", default="reacher")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--num-cpus", type=int, default=2, help="the local Ray instance's")
+    parser.add_argument("--overrides", nargs="*", default=REDUCED)
+    parser.add_argument(
+        "--ray-only",
+        action="store_true",
+        help="keep the serial phase of an earlier run in --out (its timings.json and run "
+        "dirs) and time the Ray sweep again, from an empty ray/ folder",
+    )
+    args = parser.parse_args(argv)
+    out = args.out.resolve()
+    python = sys.executable
+    if args.ray_only:
+        serial = json.loads((out / "timings.json").read_text())["serial"]
+        if (out / "ray").exists():
+            parser.error(f"--ray-only: remove {out / 'ray'} first (the points would resume)")
+    else:
+        if out.exists() and any(out.iterdir()):
+            parser.error(f"--out {out} is not empty: the runs would resume instead of running")
+        out.mkdir(parents=True, exist_ok=True)
+        serial = run_serial(args, out, python)
     listed = ",".join(f"'{o}'" for o in args.overrides)
     cmd = [
         python,
@@ -82,7 +106,9 @@ def main(argv=None):
         f"ray.num_cpus={args.num_cpus}",
         f"overrides=[{listed}]",
     ]
+    write_timings(out, serial=serial)
     ray = timed(cmd, out / "sweep_driver.log")
+    write_timings(out, serial=serial, ray=ray)
 
     print(f"{args.task}, seeds {args.seeds}, overrides: {' '.join(args.overrides)}")
     print(f"{'run':<34}{'wall time (s)':>14}{'vs serial':>11}")

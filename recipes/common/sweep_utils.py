@@ -223,6 +223,7 @@ SWEEP_SCHEMA = Schema(
         "ray.num_cpus": optional(integer(minimum=1)),
         "ray.cpus_per_point": real(0, low_open=True),
         "ray.include_dashboard": boolean(),
+        "ray.worker_niceness": optional(integer(minimum=0)),
         "progress_every_s": real(0, low_open=True),
     }
 )

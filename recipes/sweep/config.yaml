@@ -17,6 +17,9 @@ ray:
   cpus_per_point: 1  # Ray's num_cpus per point: how many run at once (torch threads: the
                      # recipe's own num_threads)
   include_dashboard: false  # the local instance's dashboard (needs ray[default])
+  # the points' niceness: Ray starts its workers at 15 (below every other job here); 0 runs
+  # them at normal priority; empty: Ray's own setting
+  worker_niceness: 0
 
 progress_every_s: 60  # how often the running points are listed while none finishes
 

@@ -64,7 +64,8 @@ def run_point(command: list[str], cwd: str, log: str, threads: int) -> dict:
     Path(log).parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as out:
         stamp = datetime.datetime.now().isoformat(timespec="seconds")
-        out.write(f"\n=== {stamp} on {socket.gethostname()}: {shlex.join(command)}\n")
+        host, nice = socket.gethostname(), os.nice(0)
+        out.write(f"\n=== {stamp} on {host}, niceness {nice}: {shlex.join(command)}\n")
         out.flush()
         proc = subprocess.run(
             command,
@@ -114,7 +115,13 @@ def run_grid(ray, cfg: DictConfig, todo: list[GridPoint]) -> dict[str, dict]:
     """Runs ``todo`` as Ray tasks; prints a line as each finishes; returns the outcomes."""
     root = str(Path(__file__).resolve().parents[2])
     threads = max(1, int(cfg.ray.cpus_per_point))
-    task = ray.remote(num_cpus=cfg.ray.cpus_per_point, max_retries=0)(run_point)
+    options = {"num_cpus": cfg.ray.cpus_per_point, "max_retries": 0}
+    if cfg.ray.worker_niceness is not None:
+        # Ray starts its workers at niceness 15, below every other job of the machine: the
+        # worker_niceness setting through the task's runtime env (as Ray's job supervisor
+        # sets it for itself) keeps a point at the driver's priority
+        options["runtime_env"] = {"env_vars": {"RAY_worker_niceness": str(cfg.ray.worker_niceness)}}
+    task = ray.remote(**options)(run_point)
     pending = {task.remote(p.command(), root, str(p.log), threads): p for p in todo}
     outcomes, started, done = {}, time.perf_counter(), 0
     while pending:
@@ -122,7 +129,8 @@ def run_grid(ray, cfg: DictConfig, todo: list[GridPoint]) -> dict[str, dict]:
         if not ready:
             names = ", ".join(p.name for p in pending.values())
             minutes = (time.perf_counter() - started) / 60
-            print(f"[sweep] {minutes:.0f} min: {len(pending)} points left ({names})", flush=True)
+            left = f"{len(pending)} point{'s' if len(pending) > 1 else ''} left"
+            print(f"[sweep] {minutes:.0f} min: {left} ({names})", flush=True)
             continue
         point = pending.pop(ready[0])
         done += 1

@@ -115,6 +115,8 @@ def test_failed_point_reported_the_other_finishes_and_a_rerun_skips_it(tmp_path)
     (line,) = [x for x in out.stdout.splitlines() if "reacher_seed1: failed" in x]
     assert "failed (exit 1)" in line and line.endswith(f"log {log1}")
     assert "DamagedRunError" in log1.read_text()
+    # the point ran at the sweep's priority, not at the niceness 15 of Ray's workers
+    assert f", niceness {os.nice(0)}: " in (point(tmp_path, 0) / "sweep.log").read_text()
     summary0 = point(tmp_path, 0) / "summary.json"
     assert json.loads(summary0.read_text())["real_steps_steps_2_3"] == 200
     table = (tmp_path / "summary_curriculum.md").read_text()
