@@ -9,6 +9,8 @@ for one real state (batch ``[]``, no gradients, deterministic exploration) of:
 * ``mixture``: :class:`~torchrl_safe.actors.MixtureActor` over pi_free (SAC's actor,
   ``network.hidden_sizes`` [256, 256]) and pi_safe, with the choice MLP of
   ``network.choice_hidden_sizes`` ([64, 64]); ``evaluate="all"`` (both sub-policies run);
+* ``mixture (chosen)``: the same with ``evaluate="chosen"`` (only the chosen sub-policy runs,
+  the way to deploy it one state at a time);
 * ``MPC``: :class:`~torchrl_safe.planners.RandomShootingPlanner` (N=500, k=10 by default,
   the default sampling) on the learned-model env of Step II (a ``DynamicsModel`` of
   ``dynamics.hidden_sizes`` [200, 200, 200], ``ConstraintDistance`` and
@@ -59,6 +61,8 @@ def build(task: str, candidates: int, horizon: int):
         for module in (pi_free, pi_safe, choice):
             module(fake.clone())  # initialise the lazy first layers
     mixture = MixtureActor(choice, [pi_free, pi_safe], mode="argmax")
+    # one state at a time: run only the sub-policy the choice picks
+    chosen = MixtureActor(choice, [pi_free, pi_safe], mode="argmax", evaluate="chosen")
     obs_dim = real.observation_spec["observation"].shape[-1]
     act_dim = real.action_spec.shape[-1]
     model = DynamicsModel(obs_dim, act_dim, hidden_sizes=(200, 200, 200))
@@ -75,7 +79,13 @@ def build(task: str, candidates: int, horizon: int):
         proposal_noise=0.3,
         proposal_fraction=0.5,
     )
-    return real, {"pi_safe": pi_safe, "mixture": mixture, "MPC": mpc, "MPC + proposal": expert}
+    return real, {
+        "pi_safe": pi_safe,
+        "mixture": mixture,
+        "mixture (chosen)": chosen,
+        "MPC": mpc,
+        "MPC + proposal": expert,
+    }
 
 
 def main(argv=None) -> None:
@@ -109,10 +119,10 @@ def main(argv=None) -> None:
         f"latency per action on {args.task}, one state, torch threads {torch.get_num_threads()}; "
         f"MPC: N={args.candidates}, k={args.horizon}"
     )
-    print(f"{'policy':<16}{'us/action':>11}{'MPC / it':>10}{'MPC+prop. / it':>16}")
+    print(f"{'policy':<18}{'us/action':>11}{'MPC / it':>10}{'MPC+prop. / it':>16}")
     for name, t in median.items():
         print(
-            f"{name:<16}{1e6 * t:>11.1f}{median['MPC'] / t:>10.1f}"
+            f"{name:<18}{1e6 * t:>11.1f}{median['MPC'] / t:>10.1f}"
             f"{median['MPC + proposal'] / t:>16.1f}"
         )
 

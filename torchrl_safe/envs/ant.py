@@ -87,12 +87,14 @@ def ant_termination(td: TensorDictBase) -> torch.Tensor:
     """Ant-v5's ``terminated`` from a transition tensordict: the next state is unhealthy.
 
     Unhealthy means the next torso height :math:`z_{t+1}` (observation[2]) lies outside
-    ``[0.2, 1.0]`` or some entry of the next observation is not finite.
+    ``[0.2, 1.0]`` or some entry of the next observation is not finite (checked through the
+    entries' sum, which is not finite whenever one entry is: one reduction on the planner's
+    ``N x k`` transitions instead of a mask of every entry).
     """
     next_obs = td.get(("next", "observation"))
     z = next_obs[..., Z_INDEX]
     low, high = HEALTHY_Z_RANGE
-    healthy = torch.isfinite(next_obs).all(-1) & (z >= low) & (z <= high)
+    healthy = torch.isfinite(next_obs.sum(-1)) & (z >= low) & (z <= high)
     return ~healthy
 
 

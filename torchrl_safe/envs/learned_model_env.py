@@ -283,8 +283,8 @@ class LearnedModelEnv(ModelBasedEnvBase):
         The public batched-imagination hook (:class:`BatchedImagination`). The model rolls
         the ``k`` steps in one call of its ``predict_sequence`` where it has one
         (:meth:`~torchrl_safe.models.DynamicsModel.predict_sequence`: the normalisers folded
-        into the layers, the action term of all ``B x k`` actions in one product; equal to
-        stepping to float rounding), else is stepped with ``predict`` ``k`` times; then the
+        into the layers, the inputs centred once for the whole rollout; equal to stepping to
+        float rounding), else is stepped with ``predict`` ``k`` times; then the
         task's reward and termination (:meth:`task_outputs`) run once on all ``B x k``
         transitions. The result holds, like a rollout of
         :meth:`~torchrl.envs.EnvBase.step` calls stacked along a last batch dim, the
@@ -389,7 +389,7 @@ class LearnedModelEnv(ModelBasedEnvBase):
         dim = state.batch_dims
         rollout = self._sequence_fn()
         if rollout is not None:
-            # one call: normalisers folded, the action term of all B x k actions at once
+            # one call for all k steps: normalisers folded, inputs centred once
             predicted = rollout(obs, sequences, member)  # [*B, k, obs]
             return torch.cat([obs.unsqueeze(dim), predicted], dim), sequences
         observations, taken = [obs], []

@@ -569,9 +569,9 @@ class DynamicsModel(TensorDictModuleBase):
         The same values (up to float rounding, ~1e-6) as ``k`` calls of :meth:`predict` with
         ``member_mode="index"`` (``member`` given) or ``"mean"`` (``member=None``), each fed
         the previous prediction, at a fraction of their cost: the normalisers are folded into
-        the first and last layers once (:meth:`inference_layers`); the first layer's action
-        term is one matrix product for all ``B x k`` actions when ``actions`` is a tensor; an
-        ensemble's rows are grouped by member once for the whole rollout, not per step. A
+        the first and last layers once (:meth:`inference_layers`), the inputs stay centred
+        for the whole rollout (no normalisation per step), and an ensemble's rows are grouped
+        by member once for the whole rollout, not per step. A
         model that samples its predictions (``sample=True``) is stepped with :meth:`predict`.
 
         Args:
@@ -662,29 +662,21 @@ class DynamicsModel(TensorDictModuleBase):
         outputs."""
         layers = self.inference_layers()
         (w_in, b_in), rest = layers[0], layers[1:]
-        d, E = self.observation_dim, self.ensemble_size
-        w_obs, w_act = w_in[:, :d], w_in[:, d:]
+        E = self.ensemble_size
         if E == 1:  # plain matrices: one member needs no batched products
-            w_obs, w_act, b_in = w_obs[0], w_act[0], b_in[0]
+            w_in, b_in = w_in[0], b_in[0]
             rest = [(w[0], b[0]) for w, b in rest]
             matmul = torch.addmm
         else:
             matmul = torch.baddbmm
-        if isinstance(actions, torch.Tensor):
-            # the action term of the first layer (its bias included) for all n x k actions
-            # in one product, laid out time-major so that each step reads a contiguous block
-            time_major = actions.transpose(0, 1)  # [k, n, a]
-            act_term = torch.matmul(time_major.unsqueeze(1) if E > 1 else time_major, w_act)
-            act_term = act_term + b_in  # [k, (E,) n, h]
         out = []
         for t in range(horizon):
-            if isinstance(actions, torch.Tensor):
-                term = act_term[t]
-            else:
-                a = actions(t, obs)
-                term = torch.matmul(a.unsqueeze(0) if E > 1 else a, w_act) + b_in
-            x = obs.unsqueeze(0).expand(E, -1, -1) if E > 1 else obs
-            h = matmul(term, x, w_obs)
+            # the first layer on [s_t, a_t] in one product per step, as a plain MLP does: an
+            # action term for all n x k actions at once is a product with an inner size of
+            # the action's (2 on Reacher) plus an [k, n, h] sum, slower than k small products
+            a = actions[:, t] if isinstance(actions, torch.Tensor) else actions(t, obs)
+            x = torch.cat([obs, a], -1)
+            h = matmul(b_in, x.unsqueeze(0).expand(E, -1, -1) if E > 1 else x, w_in)
             delta = self._hidden(h, rest, matmul) if rest else h
             if E > 1:
                 delta = delta.mean(0)
@@ -701,7 +693,6 @@ class DynamicsModel(TensorDictModuleBase):
         layers = self.inference_layers()
         (w_in, b_in), rest = layers[0], layers[1:]
         d, E, n = self.observation_dim, self.ensemble_size, obs.shape[0]
-        w_obs, w_act = w_in[:, :d], w_in[:, d:]
         counts = torch.bincount(idx, minlength=E)
         rows = int(counts.max()) if n else 0
         order = torch.argsort(idx, stable=True)
@@ -712,19 +703,18 @@ class DynamicsModel(TensorDictModuleBase):
         if isinstance(actions, torch.Tensor):
             padded = actions.new_zeros(E, rows, horizon, actions.shape[-1])
             padded[member, slot] = actions[order]
-            act_term = torch.matmul(padded.permute(2, 0, 1, 3), w_act) + b_in  # [k, E, rows, h]
         out = []
         for t in range(horizon):
+            # the first layer on [s_t, a_t] per step, as in _rollout_shared
             if isinstance(actions, torch.Tensor):
-                term = act_term[t]
+                a = padded[:, :, t]
             else:
                 current = obs.new_empty(n, d)
                 current[order] = x[member, slot]
-                a = actions(t, current)
-                term = a.new_zeros(E, rows, a.shape[-1])
-                term[member, slot] = a[order]
-                term = torch.baddbmm(b_in, term, w_act)
-            h = torch.baddbmm(term, x, w_obs)
+                step = actions(t, current)
+                a = step.new_zeros(E, rows, step.shape[-1])
+                a[member, slot] = step[order]
+            h = torch.baddbmm(b_in, torch.cat([x, a], -1), w_in)
             delta = self._hidden(h, rest, torch.baddbmm) if rest else h
             x = x + delta
             out.append(x)

@@ -117,12 +117,14 @@ class Imagined:
         That is: every entry of every predicted observation along the horizon is finite,
         the return is finite, and the smallest distance is neither NaN nor ``-inf`` (``+inf``
         is a distance: no unsafe set). Without observations only the return and distance
-        are checked.
+        are checked. The observations are checked through their sum per trajectory, which is
+        not finite whenever one entry is not (nor when the sum overflows, which only a model
+        that has diverged predicts): one reduction instead of a mask of every entry.
         """
         ok = torch.isfinite(self.returns())
         if self.observations is not None:
             dims = self.transitions.batch_dims  # [*B, k]: every entry of every step
-            ok = ok & torch.isfinite(self.observations).flatten(dims - 1).all(-1)
+            ok = ok & torch.isfinite(self.observations.flatten(dims - 1).sum(-1))
         distance = self.min_distance()
         if distance is not None:
             ok = ok & ~torch.isnan(distance) & (distance > -torch.inf)
