@@ -308,16 +308,17 @@ def test_episode_cost_given_to_the_update_overrides_the_batch_estimate():
 
 
 def test_failed_line_search_leaves_the_policy_unchanged(monkeypatch):
-    import torchrl_safe.objectives.cpo_update as cpo_update_module
+    # the KL of the step and of its line search is computed in trpo_utils (PolicySurrogates)
+    import torchrl_safe.objectives.trpo_utils as trpo_utils_module
 
-    real_kl = cpo_update_module.policy_kl
+    real_kl = trpo_utils_module.policy_kl
 
     def kl_too_large_in_the_line_search(old, new, actions=None):
         # the Fisher (built with grad) is the true one; every candidate (no grad) looks too far
         kl = real_kl(old, new, actions)
         return kl if torch.is_grad_enabled() else kl + 1.0
 
-    monkeypatch.setattr(cpo_update_module, "policy_kl", kl_too_large_in_the_line_search)
+    monkeypatch.setattr(trpo_utils_module, "policy_kl", kl_too_large_in_the_line_search)
     torch.manual_seed(0)
     loss, update = _cpo(max_backtracks=3)
     before = [p.detach().clone() for p in loss.actor_network.parameters()]

@@ -11,24 +11,23 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey, unravel_key
-from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import ValueEstimators, distance_loss
-from torchrl.objectives.value import GAE
+from tensordict.utils import NestedKey
+from torchrl.objectives.utils import ValueEstimators
 
 from torchrl_safe.objectives._common import (
     CostCriticMixin,
+    CostKeys,
+    _TrustRegionLossBase,
     check_cost_limit,
-    make_cost_gae,
+    critic_regression,
     pop_cost_hyperparams,
     set_gae_keys,
-    standardize,
 )
 
 __all__ = ["CPOLoss"]
 
 
-class CPOLoss(CostCriticMixin, LossModule):
+class CPOLoss(CostCriticMixin, _TrustRegionLossBase):
     r"""Constrained Policy Optimization's loss: the reward and cost critics' regression.
 
     CPO (Achiam et al., 2017) moves the policy by a constrained natural-gradient step, not by
@@ -123,43 +122,18 @@ class CPOLoss(CostCriticMixin, LossModule):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        """The tensordict keys of :class:`CPOLoss`, configurable with ``set_keys``.
-
-        Attributes:
-            advantage (NestedKey): the reward advantage. Default: ``"advantage"``.
-            value_target (NestedKey): the reward critic's target. Default: ``"value_target"``.
-            value (NestedKey): the reward critic's output. Default: ``"state_value"``.
-            cost_advantage (NestedKey): the cost advantage. Default: ``"cost_advantage"``.
-            cost_value_target (NestedKey): the cost critic's target.
-                Default: ``"cost_value_target"``.
-            cost_value (NestedKey): the cost critic's output. Default: ``"cost_value"``.
-            action (NestedKey): the action taken. Default: ``"action"``.
-            reward (NestedKey): the reward, under ``"next"``. Default: ``"reward"``.
-            cost (NestedKey): the per-step cost, under ``"next"``. Default: ``"cost"``.
-            done (NestedKey): the episode end, under ``"next"``. Default: ``"done"``.
-            terminated (NestedKey): the termination (no bootstrap), under ``"next"``.
-                Default: ``"terminated"``.
-        """
-
-        advantage: NestedKey = "advantage"
-        value_target: NestedKey = "value_target"
-        value: NestedKey = "state_value"
-        cost_advantage: NestedKey = "cost_advantage"
-        cost_value_target: NestedKey = "cost_value_target"
-        cost_value: NestedKey = "cost_value"
-        action: NestedKey = "action"
-        reward: NestedKey = "reward"
-        cost: NestedKey = "cost"
-        done: NestedKey = "done"
-        terminated: NestedKey = "terminated"
+    class _AcceptedKeys(CostKeys, _TrustRegionLossBase._AcceptedKeys):
+        """The tensordict keys of :class:`CPOLoss`: the reward's, as :class:`TRPOLoss` has
+        them, and the cost's (:class:`~torchrl_safe.objectives._common.CostKeys`)."""
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    default_value_estimator = ValueEstimators.GAE
 
-    actor_network: TensorDictModule
-    critic_network: TensorDictModule
+    # the reward's keys, GAE, masks and advantage are _TrustRegionLossBase's; the mixin and
+    # this class add the cost's
+    _method = "CPO"
+    _next_keys = (*_TrustRegionLossBase._next_keys, "cost")
+
     cost_critic_network: TensorDictModule
 
     def __init__(
@@ -175,94 +149,33 @@ class CPOLoss(CostCriticMixin, LossModule):
         log_explained_variance: bool = True,
         cost_key: NestedKey | None = None,
     ):
-        self._in_keys = None
         self._cost_value_estimator = None
-        super().__init__()
-        for name, net in (
-            ("actor_network", actor_network),
-            ("critic_network", critic_network),
-            ("cost_critic_network", cost_critic_network),
-        ):
-            if not isinstance(net, torch.nn.Module):
-                raise TypeError(f"{name} must be a TensorDictModule, got {type(net).__name__}.")
-        if not hasattr(actor_network, "get_dist"):
-            raise TypeError(
-                "actor_network must provide get_dist (e.g. a torchrl ProbabilisticActor), "
-                f"got {type(actor_network).__name__}."
-            )
-        self.actor_network = actor_network
-        self.critic_network = critic_network
-        self.cost_critic_network = cost_critic_network
+        super().__init__(
+            {
+                "actor_network": actor_network,
+                "critic_network": critic_network,
+                "cost_critic_network": cost_critic_network,
+            },
+            normalize_advantage=normalize_advantage,
+            loss_critic_type=loss_critic_type,
+        )
         self.cost_limit = check_cost_limit(cost_limit)
-        self.normalize_advantage = bool(normalize_advantage)
         self.center_cost_advantage = bool(center_cost_advantage)
-        if loss_critic_type not in ("l2", "l1", "smooth_l1"):
-            raise ValueError(
-                f"loss_critic_type must be 'l2', 'l1' or 'smooth_l1', got {loss_critic_type!r}."
-            )
-        self.loss_critic_type = loss_critic_type
         self.log_explained_variance = bool(log_explained_variance)
-        # The policy step moves the actor alone and the regression the critics alone: a shared
-        # trunk would be dragged along by the other update.
-        for (name_a, net_a), (name_b, net_b) in (
-            (("actor_network", actor_network), ("critic_network", critic_network)),
-            (("actor_network", actor_network), ("cost_critic_network", cost_critic_network)),
-            (("critic_network", critic_network), ("cost_critic_network", cost_critic_network)),
-        ):
-            ids = {id(p) for p in net_a.parameters()}
-            if any(id(p) in ids for p in net_b.parameters()):
-                raise ValueError(
-                    f"{name_a} and {name_b} share parameters; CPO updates them separately "
-                    "and needs separate networks."
-                )
         if cost_key is not None:
             self.set_keys(cost=cost_key)
 
-    @property
-    def functional(self) -> bool:
-        # the networks run with their own parameters: the policy step writes into them
-        return False
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            keys = set()
-            for net in (self.actor_network, self.critic_network, self.cost_critic_network):
-                for key in net.in_keys:
-                    keys.add(key)
-                    keys.add(unravel_key(("next", key)))
-            keys.add(self.tensor_keys.action)
-            for key in (
-                self.tensor_keys.reward,
-                self.tensor_keys.cost,
-                self.tensor_keys.done,
-                self.tensor_keys.terminated,
-            ):
-                keys.add(unravel_key(("next", key)))
-            self._in_keys = sorted(keys, key=str)
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    @property
-    def out_keys(self):
+    def _fixed_out_keys(self) -> list[str]:
         keys = ["loss_critic", "loss_cost_critic"]
         if self.log_explained_variance:
             keys += ["explained_variance", "cost_explained_variance"]
         return keys
 
-    @out_keys.setter
-    def out_keys(self, values):
-        raise AttributeError("CPOLoss.out_keys are fixed.")
-
     # -- value estimation -------------------------------------------------------------------
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        set_gae_keys(self._value_estimator, self.tensor_keys, cost=False)
+        super()._forward_value_estimator_keys(**kwargs)
         set_gae_keys(getattr(self, "_cost_value_estimator", None), self.tensor_keys, cost=True)
-        self._in_keys = None
 
     def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
         """Builds TorchRL's GAE for the reward and for the cost.
@@ -273,26 +186,12 @@ class CPOLoss(CostCriticMixin, LossModule):
                 and ``cost_lmbda`` (default: ``gamma`` and ``lmbda``), ``device``, and any
                 other keyword argument of :class:`~torchrl.objectives.value.GAE` (for both).
         """
-        if value_type is None:
-            value_type = self.default_value_estimator
-        if value_type != ValueEstimators.GAE:
-            raise NotImplementedError(
-                f"CPOLoss supports only ValueEstimators.GAE, got {value_type!r}."
-            )
         hp = dict(hyperparams)
         cost_gamma, cost_lmbda = pop_cost_hyperparams(hp)
-        gamma = hp.pop("gamma", 0.99)
-        lmbda = hp.pop("lmbda", 0.95)
-        hp.pop("value_network", None)
-        # the targets are regression labels: no gradient should flow through them
-        hp["differentiable"] = False
-        reward_gae = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic_network, **hp)
-        set_gae_keys(reward_gae, self.tensor_keys, cost=False)
-        self._value_estimator = reward_gae
-        self._cost_value_estimator = make_cost_gae(
-            self.cost_critic_network, self.tensor_keys, gamma=cost_gamma, lmbda=cost_lmbda, **hp
-        )
-        self.value_type = value_type
+        super().make_value_estimator(value_type, **hp)
+        # the cost GAE takes every other GAE argument of the reward's
+        shared = {k: v for k, v in hp.items() if k not in ("gamma", "lmbda")}
+        self._make_cost_value_estimator(cost_gamma, cost_lmbda, **shared)
         return self
 
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -304,33 +203,12 @@ class CPOLoss(CostCriticMixin, LossModule):
         Returns:
             the same tensordict.
         """
-        keys = self.tensor_keys
         cost = self._read_cost(tensordict)
-        reward_path = unravel_key(("next", keys.reward))
-        if reward_path not in tensordict.keys(True):
-            raise KeyError(
-                f"CPOLoss needs the reward at {reward_path!r} in its input tensordict; it is "
-                "missing."
-            )
-        with torch.no_grad():
-            self.value_estimator(tensordict)
+        super().compute_advantages(tensordict)
         self._compute_cost_advantage(tensordict, cost)
         return tensordict
 
     # -- what the policy step reads ---------------------------------------------------------
-
-    def valid_rows(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The batch flattened to ``[N]``, without the rows a loss mask marks invalid.
-
-        The masks are those TorchRL's losses honour (``loss_mask_key``, e.g. a collector's
-        ``("collector", "mask")``).
-        """
-        data = tensordict.reshape(-1)
-        for mask_key in self._loss_mask_keys():
-            mask = data.get(mask_key, None)
-            if mask is not None:
-                data = data[mask.reshape(data.shape[0], -1).all(-1)]
-        return data
 
     def surrogate_advantages(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
         r"""The reward and cost advantages of the policy step's surrogates, flat and detached.
@@ -338,11 +216,8 @@ class CPOLoss(CostCriticMixin, LossModule):
         :math:`\hat A_R` standardised (``normalize_advantage``, std floored) and
         :math:`\hat A_C` centred (``center_cost_advantage``).
         """
-        keys = self.tensor_keys
-        advantage = tensordict.get(keys.advantage).reshape(-1).detach()
-        cost_advantage = tensordict.get(keys.cost_advantage).reshape(-1).detach()
-        if self.normalize_advantage:
-            advantage = standardize(advantage)
+        (advantage,) = super().surrogate_advantages(tensordict)
+        cost_advantage = tensordict.get(self.tensor_keys.cost_advantage).reshape(-1).detach()
         if self.center_cost_advantage:
             cost_advantage = cost_advantage - cost_advantage.mean()
         return advantage, cost_advantage
@@ -369,9 +244,9 @@ class CPOLoss(CostCriticMixin, LossModule):
             ("critic", self.critic_network, keys.value, keys.value_target),
             ("cost_critic", self.cost_critic_network, keys.cost_value, keys.cost_value_target),
         ):
-            target = tensordict.get(target_key).detach()
-            prediction = net(tensordict.select(*net.in_keys, strict=False)).get(value_key)
-            loss = distance_loss(target, prediction, loss_function=self.loss_critic_type)
+            target, prediction, loss = critic_regression(
+                net, tensordict, value_key, target_key, self.loss_critic_type
+            )
             out[f"loss_{name}"] = self._reduce_loss(loss, tensordict, reduction="mean")
             if self.log_explained_variance:
                 prefix = "" if name == "critic" else "cost_"

@@ -12,18 +12,11 @@ import math
 from typing import NamedTuple
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
-from torchrl_safe._utils import check_finite, check_int, check_positive
+from torchrl_safe._utils import check_finite, check_positive
 from torchrl_safe.objectives.cpo import CPOLoss
-from torchrl_safe.objectives.trpo_utils import (
-    backtracking_line_search,
-    check_backtrack_coeff,
-    conjugate_gradient,
-    flat_grad,
-    make_fisher_vector_product,
-    policy_kl,
-)
+from torchrl_safe.objectives.trpo_utils import _TrustRegionUpdateBase
 
 __all__ = ["CPO_CASES", "CPODualSolution", "CPOUpdate", "cpo_dual_solve", "cpo_step_direction"]
 
@@ -196,7 +189,7 @@ def cpo_step_direction(v: torch.Tensor, w: torch.Tensor, solution: CPODualSoluti
     return (v - solution.nu * w) / max(solution.lam, _EPS)
 
 
-class CPOUpdate:
+class CPOUpdate(_TrustRegionUpdateBase):
     r"""The constrained natural-gradient step of CPO, applied to a :class:`CPOLoss`'s actor.
 
     On a batch collected by :math:`\pi_k` it solves
@@ -264,6 +257,8 @@ class CPOUpdate:
         (True, True)
     """
 
+    _loss_class = CPOLoss
+
     def __init__(
         self,
         loss: CPOLoss,
@@ -275,21 +270,14 @@ class CPOUpdate:
         max_backtracks: int = 15,
         backtrack_coeff: float = 0.8,
     ):
-        if not isinstance(loss, CPOLoss):
-            raise TypeError(f"loss must be a CPOLoss, got {type(loss).__name__}.")
-        self.loss = loss
-        self.max_kl = check_positive("max_kl", max_kl)
-        self.damping = check_positive("damping", damping, allow_zero=True)
-        self.cg_iters = check_int("cg_iters", cg_iters, minimum=1)
-        self.cg_residual_tol = check_positive("cg_residual_tol", cg_residual_tol, allow_zero=True)
-        self.max_backtracks = check_int("max_backtracks", max_backtracks, minimum=1)
-        self.backtrack_coeff = check_backtrack_coeff(backtrack_coeff)
-
-    def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(max_kl={self.max_kl}, damping={self.damping}, "
-            f"cg_iters={self.cg_iters}, max_backtracks={self.max_backtracks}, "
-            f"backtrack_coeff={self.backtrack_coeff})"
+        super().__init__(
+            loss,
+            max_kl=max_kl,
+            damping=damping,
+            cg_iters=cg_iters,
+            cg_residual_tol=cg_residual_tol,
+            max_backtracks=max_backtracks,
+            backtrack_coeff=backtrack_coeff,
         )
 
     def __call__(
@@ -327,8 +315,7 @@ class CPOUpdate:
             ``predicted_cost_change`` (:math:`b^\top x` of the full step).
         """
         loss = self.loss
-        if not loss._has_targets(tensordict):
-            loss.compute_advantages(tensordict)
+        self._write_targets(tensordict)
         est_cost, est_length = None, None
         if episode_cost is None or episode_length is None:
             est_cost, est_length = loss.measure_episode_cost(tensordict)
@@ -343,52 +330,19 @@ class CPOUpdate:
     step = __call__
 
     def _policy_step(self, data: TensorDictBase, episode_cost: float, horizon: float):
-        loss = self.loss
-        keys = loss.tensor_keys
-        actor = loss.actor_network
-        params = [p for p in actor.parameters() if p.requires_grad]
-        if not params:
-            raise RuntimeError("CPOUpdate: the actor has no parameter that requires grad.")
-        action = data.get(keys.action)
-        if action.requires_grad:
-            raise RuntimeError(f"the stored {keys.action!r} requires grad; detach it.")
-        advantage, cost_advantage = loss.surrogate_advantages(data)
-        obs = data.select(*actor.in_keys, strict=False)
-        with torch.no_grad():
-            old_dist = actor.get_dist(obs)
-            old_log_prob = old_dist.log_prob(action).reshape(-1)
-
-        def surrogates():
-            dist = actor.get_dist(obs)
-            ratio = (dist.log_prob(action).reshape(-1) - old_log_prob).exp()
-            return dist, (ratio * advantage).mean(), (ratio * cost_advantage).mean()
-
-        dist, reward_surr, cost_surr = surrogates()
-        g = flat_grad(reward_surr, params, retain_graph=True)
+        problem = self._surrogates(data)
+        (reward_old, cost_old), (g, b), fvp = problem.linearize(self.damping)
         # b is the gradient of the linearised *episode* cost: per-step surrogate times T
-        b = flat_grad(cost_surr, params, retain_graph=True) * horizon
-        kl = policy_kl(old_dist, dist, action).mean()
-        fvp = make_fisher_vector_product(kl, params, self.damping)
-        v = conjugate_gradient(fvp, g, self.cg_iters, self.cg_residual_tol)
-        w = conjugate_gradient(fvp, b, self.cg_iters, self.cg_residual_tol)
+        b = b * horizon
+        v = self._solve(fvp, g)
+        w = self._solve(fvp, b)
         q, r, s = g.dot(v).item(), g.dot(w).item(), b.dot(w).item()
-        c = episode_cost - loss.cost_limit
+        c = episode_cost - self.loss.cost_limit
         sol = cpo_dual_solve(q, r, s, c, self.max_kl)
         full_step = cpo_step_direction(v, w, sol).detach()
-        reward_old, cost_old = reward_surr.item(), cost_surr.item()
-        last = {}
 
-        def accept(fraction: float) -> bool:
-            with torch.no_grad():
-                new_dist, new_reward, new_cost = surrogates()
-                new_kl = policy_kl(old_dist, new_dist, action).mean().item()
-            cost_change = horizon * (new_cost.item() - cost_old)
-            reward_change = new_reward.item() - reward_old
-            last.update(kl=new_kl, cost_change=cost_change, reward_change=reward_change)
-            if not all(math.isfinite(x) for x in (new_kl, cost_change, reward_change)):
-                return False
-            if new_kl > self.max_kl:
-                return False
+        def admissible(changes: list[float]) -> bool:
+            reward_change, cost_change = changes[0], horizon * changes[1]
             if sol.case == "infeasible":
                 return cost_change <= 0
             if cost_change > max(-c, 0.0):
@@ -397,35 +351,27 @@ class CPOUpdate:
             # the cost decrease matters first
             return c > 0 or reward_change >= 0
 
-        fraction = 0.0
-        if full_step.abs().sum() > 0 and torch.isfinite(full_step).all():
-            fraction = backtracking_line_search(
-                params,
-                full_step,
-                accept,
-                max_backtracks=self.max_backtracks,
-                backtrack_coeff=self.backtrack_coeff,
-            )
-        if fraction == 0.0:
-            last = dict(kl=0.0, cost_change=0.0, reward_change=0.0)
-        device = full_step.device
-        scalar = lambda x: torch.tensor(float(x), device=device)  # noqa: E731
-        info = TensorDict(
-            {
-                "kl": scalar(last["kl"]),
-                "step_size": scalar(fraction),
-                "lambda": scalar(sol.lam),
-                "nu": scalar(sol.nu),
-                "constraint": scalar(c),
-                "episode_cost": scalar(episode_cost),
-                "episode_length": scalar(horizon),
-                "cost_surrogate": scalar(last["cost_change"]),
-                "surrogate_episode_cost": scalar(episode_cost + last["cost_change"]),
-                "reward_surrogate": scalar(last["reward_change"]),
-                "predicted_cost_change": scalar(b.dot(full_step).item()),
-                "case_id": torch.tensor(CPO_CASES.index(sol.case), device=device),
-            },
-            batch_size=[],
+        fraction, kl, (reward_change, cost_change) = self._line_search(
+            problem, full_step, [reward_old, cost_old], admissible
         )
+        cost_change = horizon * cost_change
+        device = full_step.device
+        info = self._diagnostics(
+            {
+                "kl": kl,
+                "step_size": fraction,
+                "lambda": sol.lam,
+                "nu": sol.nu,
+                "constraint": c,
+                "episode_cost": episode_cost,
+                "episode_length": horizon,
+                "cost_surrogate": cost_change,
+                "surrogate_episode_cost": episode_cost + cost_change,
+                "reward_surrogate": reward_change,
+                "predicted_cost_change": b.dot(full_step).item(),
+            },
+            device=device,
+        )
+        info.set("case_id", torch.tensor(CPO_CASES.index(sol.case), device=device))
         info.set_non_tensor("case", sol.case)
         return info

@@ -14,8 +14,8 @@ from torchrl.objectives.utils import ValueEstimators
 from torchrl_safe._utils import check_finite, check_positive
 from torchrl_safe.objectives._common import (
     CostCriticMixin,
+    CostKeys,
     check_cost_limit,
-    make_cost_gae,
     pop_cost_hyperparams,
     set_gae_keys,
     standardize,
@@ -295,21 +295,9 @@ class PPOLagrangianLoss(CostCriticMixin, ClipPPOLoss):
     """
 
     @dataclass
-    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
-        """The keys of :class:`~torchrl.objectives.ClipPPOLoss`, and the cost's.
-
-        Attributes:
-            cost_advantage (NestedKey): the cost advantage. Default: ``"cost_advantage"``.
-            cost_value_target (NestedKey): the cost critic's target.
-                Default: ``"cost_value_target"``.
-            cost_value (NestedKey): the cost critic's output. Default: ``"cost_value"``.
-            cost (NestedKey): the per-step cost, under ``"next"``. Default: ``"cost"``.
-        """
-
-        cost_advantage: NestedKey = "cost_advantage"
-        cost_value_target: NestedKey = "cost_value_target"
-        cost_value: NestedKey = "cost_value"
-        cost: NestedKey = "cost"
+    class _AcceptedKeys(CostKeys, ClipPPOLoss._AcceptedKeys):
+        """The keys of :class:`~torchrl.objectives.ClipPPOLoss`, and the cost's
+        (:class:`~torchrl_safe.objectives._common.CostKeys`)."""
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -418,9 +406,7 @@ class PPOLagrangianLoss(CostCriticMixin, ClipPPOLoss):
         super().make_value_estimator(value_type, **hp)
         # the reward estimator may be another than GAE: only the device is shared
         extra = {"device": hp["device"]} if "device" in hp else {}
-        self._cost_value_estimator = make_cost_gae(
-            self.cost_critic_network, self.tensor_keys, gamma=cost_gamma, lmbda=cost_lmbda, **extra
-        )
+        self._make_cost_value_estimator(cost_gamma, cost_lmbda, **extra)
         return self
 
     def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:

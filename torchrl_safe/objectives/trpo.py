@@ -13,26 +13,14 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from tensordict.utils import NestedKey, unravel_key
-from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import ValueEstimators, distance_loss
-from torchrl.objectives.value import GAE
 
-from torchrl_safe._utils import check_int, check_positive
-from torchrl_safe.objectives._common import set_gae_keys, standardize
-from torchrl_safe.objectives.trpo_utils import (
-    backtracking_line_search,
-    check_backtrack_coeff,
-    conjugate_gradient,
-    flat_grad,
-    make_fisher_vector_product,
-    policy_kl,
-)
+from torchrl_safe.objectives._common import _TrustRegionLossBase, critic_regression
+from torchrl_safe.objectives.trpo_utils import _TrustRegionUpdateBase
 
 __all__ = ["TRPOLoss", "TRPOUpdate"]
 
 
-class TRPOLoss(LossModule):
+class TRPOLoss(_TrustRegionLossBase):
     r"""TRPO's loss module: the policy and critic, the GAE, and the critic's regression loss.
 
     The policy moves by :class:`TRPOUpdate`'s natural-gradient step on the surrogate
@@ -84,33 +72,15 @@ class TRPOLoss(LossModule):
     """
 
     @dataclass
-    class _AcceptedKeys:
-        """The tensordict keys of :class:`TRPOLoss`, configurable with ``set_keys``.
-
-        Attributes:
-            advantage (NestedKey): the advantage. Default: ``"advantage"``.
-            value_target (NestedKey): the critic's target. Default: ``"value_target"``.
-            value (NestedKey): the critic's output. Default: ``"state_value"``.
-            action (NestedKey): the action taken. Default: ``"action"``.
-            reward (NestedKey): the reward, under ``"next"``. Default: ``"reward"``.
-            done (NestedKey): the episode end, under ``"next"``. Default: ``"done"``.
-            terminated (NestedKey): the termination, under ``"next"``. Default: ``"terminated"``.
-        """
-
-        advantage: NestedKey = "advantage"
-        value_target: NestedKey = "value_target"
-        value: NestedKey = "state_value"
-        action: NestedKey = "action"
-        reward: NestedKey = "reward"
-        done: NestedKey = "done"
-        terminated: NestedKey = "terminated"
+    class _AcceptedKeys(_TrustRegionLossBase._AcceptedKeys):
+        """The tensordict keys of :class:`TRPOLoss`, configurable with ``set_keys``: those of
+        the reward, the action and the episode ends, listed in the base's docstring."""
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    default_value_estimator = ValueEstimators.GAE
 
-    actor_network: TensorDictModule
-    critic_network: TensorDictModule
+    # the GAE, the masks, the step's advantage and the critic's regression are the base's
+    _method = "TRPO"
 
     def __init__(
         self,
@@ -120,112 +90,11 @@ class TRPOLoss(LossModule):
         normalize_advantage: bool = True,
         loss_critic_type: str = "l2",
     ):
-        self._in_keys = None
-        super().__init__()
-        for name, net in (("actor_network", actor_network), ("critic_network", critic_network)):
-            if not isinstance(net, torch.nn.Module):
-                raise TypeError(f"{name} must be a TensorDictModule, got {type(net).__name__}.")
-        if not hasattr(actor_network, "get_dist"):
-            raise TypeError(
-                "actor_network must provide get_dist (e.g. a torchrl ProbabilisticActor), "
-                f"got {type(actor_network).__name__}."
-            )
-        ids = {id(p) for p in actor_network.parameters()}
-        if any(id(p) in ids for p in critic_network.parameters()):
-            raise ValueError(
-                "actor_network and critic_network share parameters; TRPO updates them "
-                "separately and needs separate networks."
-            )
-        self.actor_network = actor_network
-        self.critic_network = critic_network
-        self.normalize_advantage = bool(normalize_advantage)
-        if loss_critic_type not in ("l2", "l1", "smooth_l1"):
-            raise ValueError(
-                f"loss_critic_type must be 'l2', 'l1' or 'smooth_l1', got {loss_critic_type!r}."
-            )
-        self.loss_critic_type = loss_critic_type
-
-    @property
-    def functional(self) -> bool:
-        # the policy step writes into the networks' own parameters
-        return False
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            keys = set()
-            for net in (self.actor_network, self.critic_network):
-                for key in net.in_keys:
-                    keys.add(key)
-                    keys.add(unravel_key(("next", key)))
-            keys.add(self.tensor_keys.action)
-            for key in (
-                self.tensor_keys.reward,
-                self.tensor_keys.done,
-                self.tensor_keys.terminated,
-            ):
-                keys.add(unravel_key(("next", key)))
-            self._in_keys = sorted(keys, key=str)
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values):
-        self._in_keys = values
-
-    @property
-    def out_keys(self):
-        return ["loss_critic"]
-
-    @out_keys.setter
-    def out_keys(self, values):
-        raise AttributeError("TRPOLoss.out_keys are fixed.")
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        set_gae_keys(self._value_estimator, self.tensor_keys, cost=False)
-        self._in_keys = None
-
-    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        """Builds TorchRL's GAE (``gamma``, ``lmbda``: default 0.99 and 0.95; any other
-        keyword argument of :class:`~torchrl.objectives.value.GAE`)."""
-        if value_type is None:
-            value_type = self.default_value_estimator
-        if value_type != ValueEstimators.GAE:
-            raise NotImplementedError(
-                f"TRPOLoss supports only ValueEstimators.GAE, got {value_type!r}."
-            )
-        hp = dict(hyperparams)
-        gamma = hp.pop("gamma", 0.99)
-        lmbda = hp.pop("lmbda", 0.95)
-        hp.pop("value_network", None)
-        hp["differentiable"] = False  # the targets are regression labels
-        gae = GAE(gamma=gamma, lmbda=lmbda, value_network=self.critic_network, **hp)
-        set_gae_keys(gae, self.tensor_keys, cost=False)
-        self._value_estimator = gae
-        self.value_type = value_type
-        return self
-
-    def compute_advantages(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Writes the advantage and value target into ``tensordict`` (batch ``[*B, T]``)."""
-        reward_path = unravel_key(("next", self.tensor_keys.reward))
-        if reward_path not in tensordict.keys(True):
-            raise KeyError(f"TRPOLoss needs the reward at {reward_path!r}; it is missing.")
-        with torch.no_grad():
-            self.value_estimator(tensordict)
-        return tensordict
-
-    def has_targets(self, tensordict: TensorDictBase) -> bool:
-        """Whether ``tensordict`` already holds the advantage and the value target."""
-        keys = tensordict.keys(True)
-        return self.tensor_keys.advantage in keys and self.tensor_keys.value_target in keys
-
-    def valid_rows(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The batch flattened to ``[N]``, without the rows a loss mask marks invalid."""
-        data = tensordict.reshape(-1)
-        for mask_key in self._loss_mask_keys():
-            mask = data.get(mask_key, None)
-            if mask is not None:
-                data = data[mask.reshape(data.shape[0], -1).all(-1)]
-        return data
+        super().__init__(
+            {"actor_network": actor_network, "critic_network": critic_network},
+            normalize_advantage=normalize_advantage,
+            loss_critic_type=loss_critic_type,
+        )
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The critic's regression loss on its (detached) GAE target, over the valid rows.
@@ -236,15 +105,18 @@ class TRPOLoss(LossModule):
         tensordict = tensordict.clone(False)
         if not self.has_targets(tensordict):
             self.compute_advantages(tensordict)
-        data = self.valid_rows(tensordict)
-        target = data.get(self.tensor_keys.value_target).detach()
-        net = self.critic_network
-        prediction = net(data.select(*net.in_keys, strict=False)).get(self.tensor_keys.value)
-        loss = distance_loss(target, prediction, loss_function=self.loss_critic_type)
+        keys = self.tensor_keys
+        _, _, loss = critic_regression(
+            self.critic_network,
+            self.valid_rows(tensordict),
+            keys.value,
+            keys.value_target,
+            self.loss_critic_type,
+        )
         return TensorDict({"loss_critic": loss.mean()}, batch_size=[])
 
 
-class TRPOUpdate:
+class TRPOUpdate(_TrustRegionUpdateBase):
     r"""TRPO's trust-region step on a :class:`TRPOLoss`'s actor.
 
     With :math:`g` the gradient of the surrogate of :class:`TRPOLoss` at the current policy
@@ -292,6 +164,8 @@ class TRPOUpdate:
         (True, True)
     """
 
+    _loss_class = TRPOLoss
+
     def __init__(
         self,
         loss: TRPOLoss,
@@ -302,19 +176,13 @@ class TRPOUpdate:
         max_backtracks: int = 10,
         backtrack_coeff: float = 0.8,
     ):
-        if not isinstance(loss, TRPOLoss):
-            raise TypeError(f"loss must be a TRPOLoss, got {type(loss).__name__}.")
-        self.loss = loss
-        self.max_kl = check_positive("max_kl", max_kl)
-        self.damping = check_positive("damping", damping, allow_zero=True)
-        self.cg_iters = check_int("cg_iters", cg_iters, minimum=1)
-        self.max_backtracks = check_int("max_backtracks", max_backtracks, minimum=1)
-        self.backtrack_coeff = check_backtrack_coeff(backtrack_coeff)
-
-    def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(max_kl={self.max_kl}, damping={self.damping}, "
-            f"cg_iters={self.cg_iters}, max_backtracks={self.max_backtracks})"
+        super().__init__(
+            loss,
+            max_kl=max_kl,
+            damping=damping,
+            cg_iters=cg_iters,
+            max_backtracks=max_backtracks,
+            backtrack_coeff=backtrack_coeff,
         )
 
     def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -327,68 +195,23 @@ class TRPOUpdate:
             TensorDict: ``kl`` (of the accepted step; 0 if none), ``step_size`` (the accepted
             line-search fraction, 0 if none) and ``surrogate_improvement``.
         """
-        loss = self.loss
-        if not loss.has_targets(tensordict):
-            loss.compute_advantages(tensordict)
-        data = loss.valid_rows(tensordict)
-        actor = loss.actor_network
-        params = [p for p in actor.parameters() if p.requires_grad]
-        if not params:
-            raise RuntimeError("TRPOUpdate: the actor has no parameter that requires grad.")
-        action = data.get(loss.tensor_keys.action)
-        if action.requires_grad:
-            raise RuntimeError(f"the stored {loss.tensor_keys.action!r} requires grad; detach it.")
-        advantage = data.get(loss.tensor_keys.advantage).reshape(-1).detach()
-        if loss.normalize_advantage:
-            advantage = standardize(advantage)
-        obs = data.select(*actor.in_keys, strict=False)
-        with torch.no_grad():
-            old_dist = actor.get_dist(obs)
-            old_log_prob = old_dist.log_prob(action).reshape(-1)
-
-        def surrogate():
-            dist = actor.get_dist(obs)
-            ratio = (dist.log_prob(action).reshape(-1) - old_log_prob).exp()
-            return dist, (ratio * advantage).mean()
-
-        dist, surr = surrogate()
-        g = flat_grad(surr, params, retain_graph=True)
-        kl = policy_kl(old_dist, dist, action).mean()
-        fvp = make_fisher_vector_product(kl, params, self.damping)
-        x = conjugate_gradient(fvp, g, self.cg_iters)
+        self._write_targets(tensordict)
+        problem = self._surrogates(self.loss.valid_rows(tensordict))
+        (surrogate,), (g,), fvp = problem.linearize(self.damping)
+        x = self._solve(fvp, g)
         shs = x.dot(fvp(x)).item()
-        surr_old = surr.item()
-        last = {"kl": 0.0, "improvement": 0.0}
-        fraction = 0.0
-        if shs > 0 and torch.isfinite(x).all():
+        # x scaled to the trust region's boundary in the KL's quadratic model; without positive
+        # curvature along x there is no such point, and no step
+        if shs > 0:
             full_step = (x * (2 * self.max_kl / shs) ** 0.5).detach()
-
-            def accept(_fraction: float) -> bool:
-                with torch.no_grad():
-                    new_dist, new_surr = surrogate()
-                    new_kl = policy_kl(old_dist, new_dist, action).mean().item()
-                improvement = new_surr.item() - surr_old
-                last.update(kl=new_kl, improvement=improvement)
-                finite = torch.isfinite(torch.tensor([new_kl, improvement])).all()
-                return bool(finite) and new_kl <= self.max_kl and improvement > 0
-
-            fraction = backtracking_line_search(
-                params,
-                full_step,
-                accept,
-                max_backtracks=self.max_backtracks,
-                backtrack_coeff=self.backtrack_coeff,
-            )
-        if fraction == 0.0:
-            last = {"kl": 0.0, "improvement": 0.0}
-        device = advantage.device
-        return TensorDict(
-            {
-                "kl": torch.tensor(float(last["kl"]), device=device),
-                "step_size": torch.tensor(float(fraction), device=device),
-                "surrogate_improvement": torch.tensor(float(last["improvement"]), device=device),
-            },
-            batch_size=[],
+        else:
+            full_step = torch.zeros_like(x)
+        fraction, kl, (improvement,) = self._line_search(
+            problem, full_step, [surrogate], lambda changes: changes[0] > 0
+        )
+        return self._diagnostics(
+            {"kl": kl, "step_size": fraction, "surrogate_improvement": improvement},
+            device=g.device,
         )
 
     step = __call__

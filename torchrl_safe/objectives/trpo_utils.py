@@ -1,18 +1,27 @@
 """Trust-region building blocks: flat parameters, conjugate gradient, Fisher products, line search.
 
-TorchRL 0.14 has no TRPO, so CPO (and later ME-TRPO) share these pieces. Each works on a plain
-list of tensors and closures, so it needs no particular loss class.
+TorchRL 0.14 has no TRPO, so TRPO and CPO share these pieces. Each works on a plain list of
+tensors and closures, so it needs no particular loss class; :class:`PolicySurrogates` ties
+them to a policy and one batch. ``_TrustRegionUpdateBase`` is what
+:class:`~torchrl_safe.objectives.TRPOUpdate` and :class:`~torchrl_safe.objectives.CPOUpdate`
+share around them: their arguments, the batch's surrogates and the line search, on a loss
+with the interface of ``_common._TrustRegionLossBase``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Sequence
 
 import torch
+from tensordict import TensorDict, TensorDictBase
 from torch import distributions as d
 from torchrl.modules.distributions.utils import has_analytic_kl
 
+from torchrl_safe._utils import check_int, check_positive
+
 __all__ = [
+    "PolicySurrogates",
     "backtracking_line_search",
     "check_backtrack_coeff",
     "conjugate_gradient",
@@ -339,3 +348,196 @@ def backtracking_line_search(
         fraction *= backtrack_coeff
     set_flat_params(params, theta0)
     return 0.0
+
+
+class PolicySurrogates:
+    r"""The importance-sampled surrogates of one on-policy batch, and the KL they move by.
+
+    Built at the policy :math:`\pi_k` that collected the batch, whose distribution on it is
+    kept; called, it evaluates at the actor's parameters in place
+
+    .. math::
+
+        \bar D_\text{KL}(\pi_k \,\|\, \pi_\theta), \qquad
+        L_i(\theta) = \mathbb{E}\Big[\frac{\pi_\theta(a|s)}{\pi_k(a|s)}\,\hat A_i\Big]
+        \ \text{for each advantage } \hat A_i
+
+    (TRPO's reward advantage; CPO's reward and cost ones). :meth:`linearize` gives what the
+    natural-gradient step needs at :math:`\pi_k`, :meth:`measure` what a line search checks
+    at a candidate.
+
+    Args:
+        actor (ProbabilisticActor): the policy; it must provide ``get_dist``.
+        observation (TensorDictBase): the actor's inputs, batch ``[N]``.
+        action (torch.Tensor): the actions taken, batch ``[N]`` first, detached.
+        advantages (sequence of torch.Tensor): the advantages, each flat ``[N]`` and detached.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> actor = ProbabilisticActor(
+        ...     TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()),
+        ...                      in_keys=["observation"], out_keys=["loc", "scale"]),
+        ...     in_keys=["loc", "scale"], distribution_class=TanhNormal)
+        >>> obs = TensorDict({"observation": torch.randn(6, 3)}, [6])
+        >>> problem = PolicySurrogates(actor, obs, torch.rand(6, 2) * 1.8 - 0.9, [torch.ones(6)])
+        >>> problem.measure()  # at pi_k: no KL yet, and every ratio is 1
+        (0.0, [1.0])
+    """
+
+    def __init__(
+        self,
+        actor,
+        observation: TensorDictBase,
+        action: torch.Tensor,
+        advantages: Sequence[torch.Tensor],
+    ):
+        self.actor = actor
+        self.observation = observation
+        self.action = action
+        self.advantages = tuple(advantages)
+        self.params = [p for p in actor.parameters() if p.requires_grad]
+        with torch.no_grad():
+            self.old_dist = actor.get_dist(observation)
+            self.old_log_prob = self.old_dist.log_prob(action).reshape(-1)
+
+    def __call__(self) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        r"""The mean KL from :math:`\pi_k` and the surrogates, at the parameters in place."""
+        dist = self.actor.get_dist(self.observation)
+        ratio = (dist.log_prob(self.action).reshape(-1) - self.old_log_prob).exp()
+        kl = policy_kl(self.old_dist, dist, self.action).mean()
+        return kl, [(ratio * advantage).mean() for advantage in self.advantages]
+
+    def linearize(
+        self, damping: float
+    ) -> tuple[list[float], list[torch.Tensor], Callable[[torch.Tensor], torch.Tensor]]:
+        r"""The surrogates' values and flat gradients, and the damped Fisher-vector product.
+
+        Call it at :math:`\pi_k`, where the Hessian of the KL is the Fisher matrix.
+        """
+        kl, surrogates = self()
+        grads = [flat_grad(s, self.params, retain_graph=True) for s in surrogates]
+        fvp = make_fisher_vector_product(kl, self.params, damping)
+        return [s.item() for s in surrogates], grads, fvp
+
+    @torch.no_grad()
+    def measure(self) -> tuple[float, list[float]]:
+        """The mean KL and the surrogates as floats, without a graph (a line-search check)."""
+        kl, surrogates = self()
+        return kl.item(), [s.item() for s in surrogates]
+
+
+class _TrustRegionUpdateBase:
+    """What TRPO's and CPO's policy steps share around their step direction.
+
+    The arguments and their checks, the batch's :class:`PolicySurrogates`, conjugate
+    gradient with the update's settings, the backtracking line search and the diagnostics.
+    A subclass sets ``_loss_class`` and writes ``__call__``. Its loss offers ``actor_network``,
+    ``tensor_keys.action``, ``has_targets``, ``compute_advantages``, ``valid_rows`` and
+    ``surrogate_advantages``, as ``_common._TrustRegionLossBase`` does.
+    """
+
+    #: the loss class the update accepts
+    _loss_class: type
+
+    def __init__(
+        self,
+        loss,
+        *,
+        max_kl: float,
+        damping: float,
+        cg_iters: int,
+        max_backtracks: int,
+        backtrack_coeff: float,
+        cg_residual_tol: float = 1e-10,
+    ):
+        if not isinstance(loss, self._loss_class):
+            raise TypeError(
+                f"loss must be a {self._loss_class.__name__}, got {type(loss).__name__}."
+            )
+        self.loss = loss
+        self.max_kl = check_positive("max_kl", max_kl)
+        self.damping = check_positive("damping", damping, allow_zero=True)
+        self.cg_iters = check_int("cg_iters", cg_iters, minimum=1)
+        self.cg_residual_tol = check_positive("cg_residual_tol", cg_residual_tol, allow_zero=True)
+        self.max_backtracks = check_int("max_backtracks", max_backtracks, minimum=1)
+        self.backtrack_coeff = check_backtrack_coeff(backtrack_coeff)
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(max_kl={self.max_kl}, damping={self.damping}, "
+            f"cg_iters={self.cg_iters}, max_backtracks={self.max_backtracks}, "
+            f"backtrack_coeff={self.backtrack_coeff})"
+        )
+
+    def _write_targets(self, tensordict: TensorDictBase) -> None:
+        # written into the caller's batch, so that the critics' regression reuses them
+        if not self.loss.has_targets(tensordict):
+            self.loss.compute_advantages(tensordict)
+
+    def _surrogates(self, data: TensorDictBase) -> PolicySurrogates:
+        """The surrogates of the valid rows ``data`` at the current policy."""
+        loss = self.loss
+        actor = loss.actor_network
+        if not any(p.requires_grad for p in actor.parameters()):
+            raise RuntimeError(
+                f"{type(self).__name__}: the actor has no parameter that requires grad."
+            )
+        action_key = loss.tensor_keys.action
+        action = data.get(action_key)
+        if action.requires_grad:
+            raise RuntimeError(f"the stored {action_key!r} requires grad; detach it.")
+        observation = data.select(*actor.in_keys, strict=False)
+        return PolicySurrogates(actor, observation, action, loss.surrogate_advantages(data))
+
+    def _solve(self, fvp: Callable[[torch.Tensor], torch.Tensor], b: torch.Tensor) -> torch.Tensor:
+        """:math:`H^{-1} b` by conjugate gradient with this update's settings."""
+        return conjugate_gradient(fvp, b, self.cg_iters, self.cg_residual_tol)
+
+    def _line_search(
+        self,
+        problem: PolicySurrogates,
+        full_step: torch.Tensor,
+        old_values: Sequence[float],
+        admissible: Callable[[list[float]], bool],
+    ) -> tuple[float, float, list[float]]:
+        """Backtracks along ``full_step`` to the largest fraction the trust region admits.
+
+        A candidate passes when its KL and the surrogates' changes from ``old_values`` are
+        finite, the KL is at most ``max_kl`` and ``admissible(changes)`` holds. A zero or
+        non-finite step is not tried.
+
+        Returns:
+            the accepted fraction with its KL and changes, or zeros (the actor unchanged).
+        """
+        last = {}
+
+        def accept(_fraction: float) -> bool:
+            kl, values = problem.measure()
+            changes = [new - old for new, old in zip(values, old_values, strict=True)]
+            last.update(kl=kl, changes=changes)
+            if not all(math.isfinite(x) for x in (kl, *changes)):
+                return False
+            return kl <= self.max_kl and admissible(changes)
+
+        fraction = 0.0
+        if full_step.abs().sum() > 0 and torch.isfinite(full_step).all():
+            fraction = backtracking_line_search(
+                problem.params,
+                full_step,
+                accept,
+                max_backtracks=self.max_backtracks,
+                backtrack_coeff=self.backtrack_coeff,
+            )
+        if fraction == 0.0:
+            return 0.0, 0.0, [0.0] * len(old_values)
+        return fraction, last["kl"], last["changes"]
+
+    @staticmethod
+    def _diagnostics(values: dict[str, float], device: torch.device) -> TensorDict:
+        """The step's diagnostics as float scalars on ``device``."""
+        return TensorDict(
+            {name: torch.tensor(float(value), device=device) for name, value in values.items()},
+            batch_size=[],
+        )
