@@ -147,6 +147,9 @@ CURRICULUM = Schema(
         "mixture.safety_weight": NON_NEGATIVE,
         "mixture.safe_class_weight": POSITIVE,
         "mixture.safe_threshold": real(0, 1, low_open=True, high_open=True),
+        "mixture.safety_margin": optional(NON_NEGATIVE),  # null: planner.safety_margin
+        "mixture.first_choice": one_of("best", "committed"),  # ChoicePlanner(first_choice=)
+        "mixture.hold_steps": integer(minimum=0),  # MixtureActor(hold_steps=)
         "mixture.beta": UNIT,
         "mixture.epochs": COUNT,
         "eval.checkpoint_every": COUNT,

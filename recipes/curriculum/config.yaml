@@ -65,6 +65,9 @@ mixture:  # Step III: choice imitation
   safety_weight: 1.0  # reward = task_reward + weight * potential field
   safe_class_weight: 5.0  # weight of the (rare) SAFE labels in the choice imitation loss
   safe_threshold: 0.5  # choose pi_safe where p(SAFE) > this (0.5: the argmax, the thesis)
+  safety_margin:  # the choice MPC's margin (null: planner.safety_margin); larger: earlier SAFE labels
+  first_choice: best  # ChoicePlanner rule: best (the thesis) | committed (a first choice whose constant sequence is predicted safe)
+  hold_steps: 0  # keep a SAFE choice this many further steps (0: the thesis' per-step choice)
   beta: 0.5
   epochs: 20
 

@@ -57,6 +57,15 @@ from torchrl_safe.transforms import ViolationCounter
 STEP = "step3_mixture"
 
 
+def choice_margin(cfg: DictConfig) -> float:
+    """The ChoicePlanner's safety margin: ``mixture.safety_margin``, or Step II's margin.
+
+    A larger margin than the one that guards real actions makes the expert's labels switch to
+    SAFE earlier, leaving the imitated choice room for its errors near the boundary."""
+    margin = cfg.mixture.get("safety_margin")
+    return cfg.planner.safety_margin if margin is None else margin
+
+
 def make_choice_module(cfg, env, keys):
     """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}."""
     net = mlp_over(
@@ -95,13 +104,15 @@ def run(cfg: DictConfig) -> dict:
         mode="argmax",
         prefer=SAFE,
         prefer_threshold=cfg.mixture.safe_threshold,
+        hold_steps=cfg.mixture.hold_steps,
     )
     choice_planner = ChoicePlanner(
         model_env,
         [pi_free, pi_safe],
         planning_horizon=cfg.mixture.horizon,
         num_candidates=cfg.mixture.num_candidates,
-        safety_margin=cfg.planner.safety_margin,
+        safety_margin=choice_margin(cfg),
+        first_choice=cfg.mixture.first_choice,
     )
     # where no choice sequence is predicted safe, Step II's safeguard planner (free to pick any
     # action) acts instead, labelled SAFE: what runs in the real env must be predicted safe
@@ -115,8 +126,13 @@ def run(cfg: DictConfig) -> dict:
         action_penalty=cfg.planner.action_penalty,
         sampling=cfg.planner.sampling,
     )
-    fallback = FallbackPlanner(choice_planner, safeguard, margin=cfg.planner.safety_margin)
+    # the choice MPC's margin: where no choice sequence keeps it, the safeguard acts, labelled SAFE
+    fallback = FallbackPlanner(choice_planner, safeguard, margin=choice_margin(cfg))
     expert = TensorDictSequential(fallback, ChoiceOverride(fallback.fallback_key, SAFE))
+    counter = real_env.transform[-1]
+    if cfg.mixture.hold_steps:
+        # the mixture's hold is state: TorchRL carries it between steps through a primer
+        real_env.append_transform(mixture.make_tensordict_primer())
     logger = make_step_logger(cfg, STEP)
     dagger = DAggerPolicy(
         expert,
@@ -131,7 +147,7 @@ def run(cfg: DictConfig) -> dict:
         dagger,
         # SAFE labels are rare (most states are far from danger): weigh them up
         ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
-        counter=real_env.transform[-1],
+        counter=counter,
         logger=logger,
         seed=cfg.seed,
         tracked=[(fallback, "fallback_calls")],
@@ -150,6 +166,8 @@ def run(cfg: DictConfig) -> dict:
     with timeit("eval"), torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         eval_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 30_000)
         eval_env.append_transform(ViolationCounter.from_cost("cost"))
+        if cfg.mixture.hold_steps:
+            eval_env.append_transform(mixture.make_tensordict_primer())
         rollouts = [
             eval_env.rollout(task.max_episode_steps, mixture, break_when_any_done=True)
             for _ in range(cfg.eval.episodes)

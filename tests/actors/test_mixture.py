@@ -302,3 +302,72 @@ def test_prefer_arguments_are_checked(bad):
     free = TensorDictModule(nn.Linear(3, 1), ["observation"], ["action"])
     with pytest.raises(ValueError, match="prefer"):
         MixtureActor(choice, [free, free], **bad)
+
+
+def _first_step_safe_choice() -> TensorDictModule:
+    # SAFE on an episode's first step only (step_count 0), FREE afterwards
+    def logits(step_count):
+        first = (step_count.reshape(step_count.shape[:-1]) == 0).float()
+        return torch.stack([1.0 - first, first], -1) * 4.0
+
+    return TensorDictModule(logits, in_keys=["step_count"], out_keys=["choice_logits"])
+
+
+def test_hold_keeps_the_preferred_choice_across_steps_and_resets_with_the_episode():
+    from torchrl.envs.utils import check_env_specs
+
+    from torchrl_safe.envs import make_env
+
+    free = TensorDictModule(
+        lambda o: torch.full((*o.shape[:-1], 2), 0.5), ["observation"], ["action"]
+    )
+    safe = TensorDictModule(lambda o: torch.zeros(*o.shape[:-1], 2), ["observation"], ["action"])
+    actor = MixtureActor(_first_step_safe_choice(), [free, safe], prefer=SAFE, hold_steps=2)
+    assert actor.out_keys[-1] == "choice_hold"
+    env = make_env("reacher", seed=0)
+    env.append_transform(actor.make_tensordict_primer())
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(2):  # the second episode starts with the hold at 0 again
+            rollout = env.rollout(6, actor)
+            assert rollout["choice"].tolist() == [SAFE, SAFE, SAFE, FREE, FREE, FREE]
+            assert rollout["choice_hold"].tolist() == [2, 1, 0, 0, 0, 0]
+            assert torch.equal(rollout["action"][:3], torch.zeros(3, 2))
+        # the primer declares the state and zeroes it at every reset
+        check_env_specs(env)
+        assert env.reset()["choice_hold"].item() == 0
+    env.close()
+
+
+def test_hold_applies_to_a_batch_element_by_element():
+    choice = TensorDictModule(lambda o: o[..., :2], ["observation"], ["choice_logits"])
+    free, safe = constant_policy(0.0), constant_policy(1.0)
+    actor = MixtureActor(choice, [free, safe], prefer=SAFE, hold_steps=3)
+    # element 0 prefers FREE with 2 held steps left, element 1 chooses SAFE itself, element 2
+    # prefers FREE with nothing left
+    td = TensorDict(
+        {
+            "observation": torch.tensor([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]),
+            "choice_hold": torch.tensor([2, 0, 0]),
+        },
+        [3],
+    )
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = actor(td)
+    assert out["choice"].tolist() == [SAFE, SAFE, FREE]
+    assert out["choice_hold"].tolist() == [1, 3, 0]
+    assert out["action"][:, 0].tolist() == [1.0, 1.0, 0.0]
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"hold_steps": -1, "prefer": SAFE}, "hold_steps must be an int >= 0"),
+        ({"hold_steps": True, "prefer": SAFE}, "hold_steps must be an int >= 0"),
+        ({"hold_steps": 2}, "needs prefer"),
+    ],
+)
+def test_hold_arguments_are_checked(bad, match):
+    choice = TensorDictModule(nn.Linear(3, 2), ["observation"], ["choice_logits"])
+    free = TensorDictModule(nn.Linear(3, 1), ["observation"], ["action"])
+    with pytest.raises(ValueError, match=match):
+        MixtureActor(choice, [free, free], **bad)

@@ -14,7 +14,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import TransformedEnv
 
 from torchrl_safe.envs import LearnedModelEnv
-from torchrl_safe.planners import ChoicePlanner
+from torchrl_safe.planners import ChoicePlanner, PredictedSafety
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
 
 
@@ -102,6 +102,9 @@ def test_plan_follows_the_chosen_policies_on_the_predicted_states():
         ({"policies": "one"}, "at least two sub-policies"),
         ({"num_candidates": 1}, "num_candidates must be >= the 2 policies"),
         ({"planning_horizon": -2}, "planning_horizon must be an int >= 1"),
+        ({"first_choice": "last"}, "first_choice must be one of"),
+        ({"first_choice": "committed", "include_constant": False}, "include_constant=True"),
+        ({"first_choice": "committed"}, "needs a safety_margin"),
     ],
 )
 def test_bad_arguments(kwargs, match):
@@ -111,3 +114,33 @@ def test_bad_arguments(kwargs, match):
         args["policies"] = policies()[:1]
     with pytest.raises(ValueError, match=match):
         ChoicePlanner(env, **args)
+
+
+def test_committed_first_choice_switches_as_soon_as_free_alone_would_violate():
+    # approaching the wall at speed: "best" keeps choosing FREE while a later switch to SAFE
+    # still saves the sequence; "committed" chooses FREE only where FREE for the whole
+    # horizon is predicted safe, so it switches earlier, and never later
+    real = PointMassEnv()
+    env = model_env(real)
+    free, safe = policies()
+    kwargs = {"planning_horizon": 10, "num_candidates": 64, "safety_margin": 0.0}
+    best = ChoicePlanner(env, [free, safe], **kwargs)
+    committed = ChoicePlanner(env, [free, safe], first_choice="committed", **kwargs)
+    free_alone_safe = PredictedSafety(env, free, horizon=10, margin=0.0)
+    td = real.reset()
+    rows = []
+    for x in torch.linspace(0.0, 0.7, 15).tolist():
+        state = td.clone()
+        state["observation"] = torch.tensor([x, 0.0, 1.5, 0.0])
+        torch.manual_seed(0)
+        by_best = int(best(state.clone())["choice"])
+        torch.manual_seed(0)
+        by_committed = int(committed(state.clone())["choice"])
+        rows.append((x, by_best, by_committed, bool(free_alone_safe(free(state.clone())))))
+    for x, by_best, by_committed, free_ok in rows:
+        if by_committed == 0:
+            assert free_ok, f"x={x}: committed chose FREE where FREE alone is predicted unsafe"
+        if by_best == 1:
+            assert by_committed == 1, f"x={x}: committed switched later than best"
+    # the rules differ: somewhere "best" still chooses FREE although FREE alone would crash
+    assert any(b == 0 and c == 1 and not ok for _, b, c, ok in rows), rows

@@ -118,9 +118,18 @@ class MixtureActor(TensorDictModuleBase):
             on weaker evidence, trading return for fewer missed switches. Default ``None``
             (the argmax, the thesis' rule). Sampling (``mode="sample"``) is not affected.
         prefer_threshold (float): in ``(0, 1)``. Default 0.5.
-        logits_key, probs_key, choice_key, action_key, log_prob_key (NestedKey): the entries'
-            names. Defaults ``"choice_logits"``, ``"choice_probs"``, ``"choice"``,
-            ``"action"``, ``"choice_log_prob"``.
+        hold_steps (int): once the deterministic choice picks ``prefer`` (by the argmax or
+            the threshold), keep it for this many further steps whatever the choice module
+            says. A choice probability near the boundary otherwise alternates between the
+            policies step by step, and the alternation of, say, pi_free's throttle and
+            pi_safe's brake is neither policy's behaviour. Needs ``prefer``. The steps left
+            are state, ``hold_key`` (int64 ``[*B]``), read from the input and written back:
+            add :meth:`make_tensordict_primer` to the env, so that the env's specs declare it
+            and every reset (partial ones too) zeroes it, as for TorchRL's recurrent modules
+            (a missing entry counts as 0). Default 0 (no hold, the thesis' per-step choice).
+        logits_key, probs_key, choice_key, action_key, log_prob_key, hold_key (NestedKey):
+            the entries' names. Defaults ``"choice_logits"``, ``"choice_probs"``,
+            ``"choice"``, ``"action"``, ``"choice_log_prob"``, ``"choice_hold"``.
 
     Reference: thesis section 4.4.3, equation 4.1 and Figure 4.1.
 
@@ -159,11 +168,13 @@ class MixtureActor(TensorDictModuleBase):
         return_log_prob: bool = False,
         prefer: int | None = None,
         prefer_threshold: float = 0.5,
+        hold_steps: int = 0,
         logits_key: NestedKey = "choice_logits",
         probs_key: NestedKey = "choice_probs",
         choice_key: NestedKey = "choice",
         action_key: NestedKey = "action",
         log_prob_key: NestedKey = "choice_log_prob",
+        hold_key: NestedKey = "choice_hold",
     ):
         name = type(self).__name__
         if mode not in MODES:
@@ -206,7 +217,15 @@ class MixtureActor(TensorDictModuleBase):
             raise ValueError(
                 f"{name}: prefer_threshold must be a float in (0, 1), got {prefer_threshold!r}."
             )
+        if isinstance(hold_steps, bool) or not isinstance(hold_steps, int) or hold_steps < 0:
+            raise ValueError(f"{name}: hold_steps must be an int >= 0, got {hold_steps!r}.")
+        if hold_steps and prefer is None:
+            raise ValueError(
+                f"{name}: hold_steps={hold_steps} needs prefer (the policy to hold), got None."
+            )
         super().__init__()
+        self.hold_steps = hold_steps
+        self.hold_key = hold_key
         self.choice_module = choice_module
         self.policies = nn.ModuleList(policies)
         self.prefer = prefer
@@ -223,9 +242,22 @@ class MixtureActor(TensorDictModuleBase):
         out_keys = [logits_key, probs_key, choice_key, action_key]
         if return_log_prob:
             out_keys.append(log_prob_key)
+        if hold_steps:
+            out_keys.append(hold_key)
         self.out_keys = out_keys
         if freeze_subpolicies:
             self.policies.requires_grad_(False)
+
+    def make_tensordict_primer(self):
+        """A :class:`~torchrl.envs.TensorDictPrimer` for ``hold_key``: append it to the env
+        the mixture acts in, so that the steps left of a hold carry over from one step to the
+        next and start at 0 in every episode (as TorchRL's recurrent modules' primers do)."""
+        from torchrl.data import Unbounded
+        from torchrl.envs import TensorDictPrimer
+
+        return TensorDictPrimer(
+            {self.hold_key: Unbounded(shape=(), dtype=torch.int64)}, default_value=0
+        )
 
     @property
     def num_policies(self) -> int:
@@ -248,6 +280,20 @@ class MixtureActor(TensorDictModuleBase):
     def get_dist(self, tensordict: TensorDictBase) -> Categorical:
         """The choice distribution :math:`c_\\theta(\\cdot \\mid s)` as a torch ``Categorical``."""
         return Categorical(logits=self.choice_logits(tensordict))
+
+    def _hold(self, tensordict: TensorDictBase, choice: torch.Tensor) -> torch.Tensor:
+        # steps left of a running hold; a fresh one starts wherever the preferred policy is
+        # chosen by the rule itself, and the held steps count down
+        left = tensordict.get(self.hold_key, None)
+        if left is None:
+            left = torch.zeros_like(choice)
+        chosen = choice == self.prefer
+        held = ~chosen & (left > 0)
+        left = torch.where(
+            chosen, torch.full_like(choice, self.hold_steps), (left - 1).clamp_min(0)
+        )
+        tensordict.set(self.hold_key, left)
+        return torch.where(held, torch.full_like(choice, self.prefer), choice)
 
     def _deterministic(self) -> bool:
         return self.mode == "argmax" or exploration_type() in _DETERMINISTIC_TYPES
@@ -308,6 +354,8 @@ class MixtureActor(TensorDictModuleBase):
                 # exceeds the threshold (0.5 with two policies is the argmax)
                 preferred = logits.softmax(-1)[..., self.prefer] > self.prefer_threshold
                 choice = torch.where(preferred, torch.full_like(choice, self.prefer), choice)
+            if self.hold_steps:
+                choice = self._hold(tensordict, choice)
         else:
             choice = Categorical(logits=logits).sample()
         if self.evaluate == "chosen" and tensordict.numel() > 0:
@@ -364,4 +412,8 @@ class MixtureActor(TensorDictModuleBase):
         return torch.logsumexp(log_c + torch.stack(log_pi, -1), dim=-1)
 
     def extra_repr(self) -> str:
-        return f"num_policies={self.num_policies}, mode={self.mode!r}, evaluate={self.evaluate!r}"
+        hold = f", hold_steps={self.hold_steps}" if self.hold_steps else ""
+        return (
+            f"num_policies={self.num_policies}, mode={self.mode!r}, evaluate={self.evaluate!r}"
+            f"{hold}"
+        )

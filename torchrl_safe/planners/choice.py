@@ -23,7 +23,10 @@ from torchrl_safe.planners.random_shooting import (
     set_rollout_keys,
 )
 
-__all__ = ["ChoicePlanner"]
+__all__ = ["ChoicePlanner", "FIRST_CHOICE_RULES"]
+
+#: accepted values of ``first_choice``.
+FIRST_CHOICE_RULES = ("best", "committed")
 
 
 class ChoicePlanner(MPCPlannerBase):
@@ -59,6 +62,15 @@ class ChoicePlanner(MPCPlannerBase):
         include_constant (bool): include the ``P`` constant sequences. Default ``True``.
         deterministic_policies (bool): run the sub-policies under
             ``ExplorationType.DETERMINISTIC`` while planning. Default ``True``.
+        first_choice (str): ``"best"`` (default, the thesis): the first choice of the best
+            predicted-safe sequence. ``"committed"``: a sequence counts as predicted safe
+            only if its first policy's constant sequence (that policy for the whole horizon)
+            is predicted safe too, wherever some constant sequence is. The first choice then
+            turns to another policy as soon as the current one's own continuation is
+            predicted to violate, not at the last step at which a later switch could still
+            save it: the labels an imitated choice learns from keep a horizon's slack. Where
+            no constant sequence is predicted safe the rule is ``"best"``'s. Needs
+            ``include_constant``.
         action_key, reward_key, done_key, distance_key, safety_margin, plan_key: as in
             :class:`~torchrl_safe.planners.RandomShootingPlanner` (``reward_key`` is the
             reward's key in the env's step output, ``("next", "reward")``, as in TorchRL's
@@ -99,6 +111,7 @@ class ChoicePlanner(MPCPlannerBase):
         choice_key: NestedKey = "choice",
         include_constant: bool = True,
         deterministic_policies: bool = True,
+        first_choice: str = "best",
         action_key: NestedKey = "action",
         reward_key: NestedKey = ("next", "reward"),
         done_key: NestedKey = ("next", "done"),
@@ -120,6 +133,16 @@ class ChoicePlanner(MPCPlannerBase):
                 f"is set, got {num_candidates}."
             )
         self.deterministic_policies = bool(deterministic_policies)
+        if first_choice not in FIRST_CHOICE_RULES:
+            raise ValueError(
+                f"first_choice must be one of {FIRST_CHOICE_RULES}, got {first_choice!r}."
+            )
+        if first_choice == "committed" and not self.include_constant:
+            raise ValueError(
+                "first_choice='committed' needs include_constant=True (it reads the constant "
+                "sequences' predicted safety)."
+            )
+        self.first_choice = first_choice
         self.choice_key = choice_key
         set_rollout_keys(
             self,
@@ -130,6 +153,12 @@ class ChoicePlanner(MPCPlannerBase):
             safety_margin=safety_margin,
             plan_key=plan_key,
         )
+        if first_choice == "committed" and (safety_margin is None or distance_key is None):
+            raise ValueError(
+                "first_choice='committed' ranks by predicted safety: it needs a safety_margin "
+                f"and a distance_key, got safety_margin={safety_margin!r}, "
+                f"distance_key={distance_key!r}."
+            )
         plan_keys = plan_out_keys(plan_key, (*PLAN_ENTRIES, "choices"))
         self.out_keys = [*self.out_keys, choice_key, *plan_keys]
 
@@ -153,6 +182,19 @@ class ChoicePlanner(MPCPlannerBase):
                 actions.append(policy(sub).get(self.action_key))
         return torch.stack(actions, dim=state.batch_dims)
 
+    def _committed_distance(
+        self, choices: torch.Tensor, distance: torch.Tensor, finite: torch.Tensor
+    ) -> torch.Tensor:
+        """``distance`` for ranking under ``first_choice="committed"``: capped at the margin
+        (so ranked unsafe) for the sequences whose first policy's constant sequence is not
+        predicted safe, in the states where some constant sequence is."""
+        margin = self.safety_margin
+        p = len(self.policies)
+        constant_safe = (distance[..., :p] > margin) & finite[..., :p]  # [*B, P]
+        first_ok = constant_safe.gather(-1, choices[..., 0])  # [*B, M]
+        demote = ~first_ok & constant_safe.any(-1, keepdim=True)
+        return torch.where(demote, distance.clamp_max(margin), distance)
+
     def plan(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The best choice sequence from the states of ``tensordict`` (batch ``[*B]``), which
         is not modified: a tensordict ``[*B]`` with the entries listed in the class doc."""
@@ -174,11 +216,15 @@ class ChoicePlanner(MPCPlannerBase):
             imagined = imagine_with_keys(self, start, action_fn)
             returns = imagined.returns()  # [*B, M]
             distance = imagined.min_distance()
+            finite = imagined.finite()
+            ranked = distance
+            if self.first_choice == "committed":
+                ranked = self._committed_distance(choices, distance, finite)
             best = best_candidate(
                 returns,
-                distance,
+                ranked,
                 self.safety_margin,
-                imagined.finite(),
+                finite,
                 owner=type(self).__name__,
             )
             pick = best.reshape(*batch, 1, 1)
