@@ -11,11 +11,20 @@ for one real state (batch ``[]``, no gradients, deterministic exploration) of:
   ``network.choice_hidden_sizes`` ([64, 64]); ``evaluate="all"`` (both sub-policies run);
 * ``mixture (chosen)``: the same with ``evaluate="chosen"`` (only the chosen sub-policy runs,
   the way to deploy it one state at a time);
+* ``pi_free``: SAC's actor alone (TorchRL's ``ProbabilisticActor`` with a ``TanhNormal``,
+  its deterministic action), the floor of a mixture step that chooses it;
 * ``MPC``: :class:`~torchrl_safe.planners.RandomShootingPlanner` (N=500, k=10 by default,
   the default sampling) on the learned-model env of Step II (a ``DynamicsModel`` of
   ``dynamics.hidden_sizes`` [200, 200, 200], ``ConstraintDistance`` and
   ``PotentialFieldReward``), the expert pi_safe imitates; and the same planner with
-  Step II's proposal (half of the candidates from pi_free plus noise).
+  Step II's proposal (half of the candidates from pi_free plus noise);
+* ``choice MPC``: :class:`~torchrl_safe.planners.ChoicePlanner` over pi_free and pi_safe
+  (M=64 choice sequences, k=10: ``mixture.num_candidates`` and ``mixture.horizon``), the
+  Step III expert whose choices the mixture imitates (its fallback to the Step II planner,
+  where no choice sequence is predicted safe, only adds to it).
+
+The ratios: pi_safe against the MPC (what it imitates), the mixture against the choice MPC
+(what it imitates) and against the MPC.
 
 Networks are untrained (latency does not depend on the weights). Calls are interleaved over
 ``--repeats`` rounds of ``--calls`` calls each; the table gives the median time per action
@@ -45,11 +54,11 @@ from recipes.common.factories import make_policy_network, mlp_over  # noqa: E402
 from torchrl_safe.actors import MixtureActor  # noqa: E402
 from torchrl_safe.envs import LearnedModelEnv, get_task, make_constraint, make_env  # noqa: E402
 from torchrl_safe.models import DynamicsModel  # noqa: E402
-from torchrl_safe.planners import RandomShootingPlanner  # noqa: E402
+from torchrl_safe.planners import ChoicePlanner, RandomShootingPlanner  # noqa: E402
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward  # noqa: E402
 
 
-def build(task: str, candidates: int, horizon: int):
+def build(task: str, candidates: int, horizon: int, choice_candidates: int = 64):
     real = make_env(task, seed=0)
     keys = ["observation", *get_task(task).context_keys]
     torch.manual_seed(0)
@@ -79,12 +88,17 @@ def build(task: str, candidates: int, horizon: int):
         proposal_noise=0.3,
         proposal_fraction=0.5,
     )
+    choice_mpc = ChoicePlanner(
+        model_env, [pi_free, pi_safe], planning_horizon=horizon, num_candidates=choice_candidates
+    )
     return real, {
         "pi_safe": pi_safe,
+        "pi_free": pi_free,
         "mixture": mixture,
         "mixture (chosen)": chosen,
         "MPC": mpc,
         "MPC + proposal": expert,
+        "choice MPC": choice_mpc,
     }
 
 
@@ -93,12 +107,13 @@ def main(argv=None) -> None:
     parser.add_argument("--task", default="reacher")
     parser.add_argument("--candidates", type=int, default=500)
     parser.add_argument("--horizon", type=int, default=10)
+    parser.add_argument("--choice-candidates", type=int, default=64)
     parser.add_argument("--calls", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    real, policies = build(args.task, args.candidates, args.horizon)
+    real, policies = build(args.task, args.candidates, args.horizon, args.choice_candidates)
     state = real.reset()
     times = {name: [] for name in policies}
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -107,7 +122,7 @@ def main(argv=None) -> None:
                 policy(state.clone())
         for _ in range(args.repeats):
             for name, policy in policies.items():
-                calls = args.calls if not name.startswith("MPC") else max(1, args.calls // 10)
+                calls = args.calls if "MPC" not in name else max(1, args.calls // 10)
                 inputs = [state.clone() for _ in range(calls)]
                 start = time.perf_counter()
                 for td in inputs:
@@ -117,13 +132,16 @@ def main(argv=None) -> None:
     median = {name: statistics.median(t) for name, t in times.items()}
     print(
         f"latency per action on {args.task}, one state, torch threads {torch.get_num_threads()}; "
-        f"MPC: N={args.candidates}, k={args.horizon}"
+        f"MPC: N={args.candidates}, k={args.horizon}; choice MPC: M={args.choice_candidates}"
     )
-    print(f"{'policy':<18}{'us/action':>11}{'MPC / it':>10}{'MPC+prop. / it':>16}")
+    print(
+        f"{'policy':<18}{'us/action':>11}{'MPC / it':>10}{'MPC+prop. / it':>16}"
+        f"{'choice MPC / it':>17}"
+    )
     for name, t in median.items():
         print(
             f"{name:<18}{1e6 * t:>11.1f}{median['MPC'] / t:>10.1f}"
-            f"{median['MPC + proposal'] / t:>16.1f}"
+            f"{median['MPC + proposal'] / t:>16.1f}{median['choice MPC'] / t:>17.1f}"
         )
 
 

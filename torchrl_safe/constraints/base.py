@@ -14,15 +14,33 @@ __all__ = ["Constraint", "UnionConstraint", "select_position"]
 
 def select_position(value: torch.Tensor, indices: tuple[int, ...]) -> torch.Tensor:
     """The entries ``indices`` of the last dimension of ``value`` (shape ``[*B, len(indices)]``)."""
-    if value.shape[-1] <= max(indices):
-        raise ValueError(
-            f"position_indices={indices} do not fit an entry whose last dimension is "
-            f"{value.shape[-1]}."
-        )
-    first = indices[0]
-    if indices == tuple(range(first, first + len(indices))):
-        return value[..., first : first + len(indices)]  # a view: no gather on the hot path
-    return value[..., list(indices)]
+    return PositionSelector(indices)(value)
+
+
+class PositionSelector:
+    """:func:`select_position` for fixed ``indices``, with its plan made once.
+
+    A constraint's distance runs on every real and imagined step; on one state the Python
+    around three tensor ops costs as much as the ops, so the index check's bound and the
+    choice between a view (consecutive indices) and a gather are settled at construction.
+    """
+
+    def __init__(self, indices: tuple[int, ...]):
+        self.indices = tuple(indices)
+        self._bound = max(self.indices)
+        first = self.indices[0]
+        if self.indices == tuple(range(first, first + len(self.indices))):
+            self._slice = slice(first, first + len(self.indices))  # a view: no gather
+        else:
+            self._slice = list(self.indices)
+
+    def __call__(self, value: torch.Tensor) -> torch.Tensor:
+        if value.shape[-1] <= self._bound:
+            raise ValueError(
+                f"position_indices={self.indices} do not fit an entry whose last dimension is "
+                f"{value.shape[-1]}."
+            )
+        return value[..., self._slice]
 
 
 class ConstantCache:

@@ -12,8 +12,8 @@ from torchrl_safe._utils import check_finite, check_positive, read_key
 from torchrl_safe.constraints.base import (
     ConstantCache,
     Constraint,
+    PositionSelector,
     check_indices,
-    select_position,
 )
 
 __all__ = ["ParallelBarriers", "BoxObstacle", "CircleObstacles"]
@@ -79,6 +79,7 @@ class ParallelBarriers(Constraint):
         if not self.high > self.low:
             raise ValueError(f"high must be greater than low, got low={low}, high={high}.")
         (self.position_index,) = check_indices([position_index], 1)
+        self._select = PositionSelector((self.position_index,))
         self.buffer_width = check_finite("buffer_width", buffer_width)
         if not 0.0 <= self.buffer_width < (self.high - self.low) / 2:
             raise ValueError(
@@ -90,7 +91,7 @@ class ParallelBarriers(Constraint):
 
     def _coordinate(self, td: TensorDictBase) -> torch.Tensor:
         value = read_key(td, self.position_key, self)
-        return select_position(value, (self.position_index,))[..., 0]
+        return self._select(value)[..., 0]
 
     def distance(self, td: TensorDictBase) -> torch.Tensor:
         p = self._coordinate(td)
@@ -156,17 +157,17 @@ class BoxObstacle(Constraint):
         if position_indices is None:
             position_indices = range(len(self.center))
         self.position_indices = check_indices(position_indices, len(self.center))
+        self._select = PositionSelector(self.position_indices)
         self.position_key = position_key
         self.in_keys = [position_key]
         self._constants = ConstantCache(center=self.center, half=self.half_extents)
 
     def distance(self, td: TensorDictBase) -> torch.Tensor:
-        p = select_position(read_key(td, self.position_key, self), self.position_indices)
+        p = self._select(read_key(td, self.position_key, self))
         constants = self._constants.get(p)
-        q = (p - constants["center"]).abs() - constants["half"]
-        outside = q.clamp_min(0).norm(dim=-1)
-        inside = q.max(dim=-1).values.clamp_max(0)
-        return outside + inside
+        q = (p - constants["center"]).abs().sub_(constants["half"])
+        inside = q.amax(-1).clamp_max(0)
+        return torch.linalg.vector_norm(q.clamp_min(0), dim=-1) + inside
 
     def __repr__(self) -> str:
         return (
@@ -221,20 +222,21 @@ class CircleObstacles(Constraint):
     ):
         self.radius = check_positive("radius", radius)
         self.position_indices = check_indices(position_indices)
+        self._select = PositionSelector(self.position_indices)
         self.centers_key = centers_key
         self.position_key = position_key
         self.in_keys = [position_key, centers_key]
 
     def distance(self, td: TensorDictBase) -> torch.Tensor:
-        p = select_position(read_key(td, self.position_key, self), self.position_indices)
+        p = self._select(read_key(td, self.position_key, self))
         centers = read_key(td, self.centers_key, self)
         if centers.shape[-1] != p.shape[-1]:
             raise ValueError(
                 f"{self.centers_key!r} must have shape [*B, K, {p.shape[-1]}], got "
                 f"{tuple(centers.shape)}."
             )
-        gaps = (p.unsqueeze(-2) - centers).norm(dim=-1) - self.radius
-        return gaps.min(dim=-1).values
+        gaps = torch.linalg.vector_norm(p.unsqueeze(-2) - centers, dim=-1)
+        return gaps.amin(-1) - self.radius
 
     def __repr__(self) -> str:
         return (
