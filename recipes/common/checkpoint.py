@@ -216,6 +216,15 @@ class StepArtifacts:
         legacy = self.path("data")  # the single folder of earlier versions
         return sorted(found) + ([legacy] if legacy.is_dir() else [])
 
+    def data_folder(self) -> Path | None:
+        """The newest replay-buffer dump of this step (``data_<n>/``), or ``None``.
+
+        Step I keeps its last one when it finishes: every transition it collected, which
+        later steps may read with TorchRL's ``ReplayBuffer.loads``.
+        """
+        folders = self._data_folders()
+        return folders[-1] if folders else None
+
     def save_checkpoint(self, state: dict[str, Any], *, buffer=None) -> None:
         """Writes ``checkpoint.pt`` atomically, with ``buffer`` (a replay buffer) if given.
 

@@ -150,6 +150,7 @@ CURRICULUM = Schema(
         "mixture.safety_margin": optional(NON_NEGATIVE),  # null: planner.safety_margin
         "mixture.first_choice": one_of("best", "committed"),  # ChoicePlanner(first_choice=)
         "mixture.hold_steps": integer(minimum=0),  # MixtureActor(hold_steps=)
+        "mixture.prior_states": integer(minimum=0),  # Step I states labelled by the model
         "mixture.beta": UNIT,
         "mixture.epochs": COUNT,
         "eval.checkpoint_every": COUNT,

@@ -85,6 +85,7 @@ def run_dagger_rounds(
     seed: int | None = None,
     tracked: Sequence[tuple[object, str]] = (),
     after_round: Callable[[int], dict] | None = None,
+    prior: TensorDictBase | None = None,
 ) -> list[dict]:
     """Runs DAgger rounds on ``env`` until ``rounds`` are done, checkpointing after each one.
 
@@ -108,10 +109,18 @@ def run_dagger_rounds(
     ``planned_calls``): they are checkpointed with the rounds and restored on resume.
     ``after_round(index)``, if given, runs after each round's fit; its entries join the
     round's report (e.g. an evaluation of the learner: a learning curve).
+
+    ``prior``, if given, is a flat tensordict of labelled states (the entries
+    ``policy.labelled`` writes) put in the buffer before round 0, so that every fit trains on
+    them too: states the rounds may never visit, labelled by a cheaper rule. A resumed step
+    finds them in its checkpointed buffer.
     """
     frames = steps_per_round * max(env.batch_size.numel(), 1)
+    extra = 0 if prior is None else prior.numel()
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(rounds * frames, **({"device": env.device} if env.device else {}))
+        storage=LazyTensorStorage(
+            rounds * frames + extra, **({"device": env.device} if env.device else {})
+        )
     )
     params = [p for p in loss_module.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=1e-3)
@@ -133,6 +142,8 @@ def run_dagger_rounds(
                 f"version); delete {art.dir} to run step {art.step!r} again."
             )
         print(f"[{art.step}] resuming after round {checkpoint['round']}")
+    elif prior is not None:
+        buffer.extend(prior)
     start = len(history)
     if start < rounds:
         policy.beta = float(beta) ** start

@@ -68,6 +68,7 @@ mixture:  # Step III: choice imitation
   safety_margin:  # the choice MPC's margin (null: planner.safety_margin); larger: earlier SAFE labels
   first_choice: best  # ChoicePlanner rule: best (the thesis) | committed (a first choice whose constant sequence is predicted safe)
   hold_steps: 0  # keep a SAFE choice this many further steps (0: the thesis' per-step choice)
+  prior_states: 0  # Step I states labelled by the model (SAFE where pi_free alone is predicted unsafe), trained on with DAgger's
   beta: 0.5
   epochs: 20
 

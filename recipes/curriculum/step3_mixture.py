@@ -41,6 +41,7 @@ from recipes.common import (
     set_num_threads,
     task_features,
 )
+from recipes.common.choice import choice_margin, choice_prior
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from recipes.common.evaluation import episode_violations, mean_measures
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
@@ -55,15 +56,6 @@ from torchrl_safe.planners import (
 from torchrl_safe.transforms import ViolationCounter
 
 STEP = "step3_mixture"
-
-
-def choice_margin(cfg: DictConfig) -> float:
-    """The ChoicePlanner's safety margin: ``mixture.safety_margin``, or Step II's margin.
-
-    A larger margin than the one that guards real actions makes the expert's labels switch to
-    SAFE earlier, leaving the imitated choice room for its errors near the boundary."""
-    margin = cfg.mixture.get("safety_margin")
-    return cfg.planner.safety_margin if margin is None else margin
 
 
 def make_choice_module(cfg, env, keys):
@@ -141,16 +133,19 @@ def run(cfg: DictConfig) -> dict:
         label_keys=["choice"],
         seed=cfg.seed,
     )
+    # SAFE labels are rare (most states are far from danger): weigh them up
+    loss = ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight])
+    state_keys = [key for key in loss.in_keys if key != "choice"]
     history = run_dagger_rounds(
         art,
         real_env,
         dagger,
-        # SAFE labels are rare (most states are far from danger): weigh them up
-        ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight]),
+        loss,
         counter=counter,
         logger=logger,
         seed=cfg.seed,
         tracked=[(fallback, "fallback_calls")],
+        prior=choice_prior(cfg, STEP, model_env, pi_free, state_keys),
         **dagger_settings(cfg.mixture),
     )
     art.save("choice.pt", choice.state_dict())

@@ -80,3 +80,28 @@ def test_rounds_report_and_resume(tmp_path):
     total = sum(r["violations"] for r in history3)
     assert total == float(counter2.total_violations.sum())
     assert 0.0 < history3[2]["learner_tried"] < 1.0
+
+
+def test_prior_states_are_trained_on_from_the_first_round_and_kept_on_resume(tmp_path):
+    from tensordict import TensorDict
+
+    art = StepArtifacts(tmp_path, "step")
+    env, counter, policy, loss = setup()
+    # labelled states the rounds never visit: observation (5, 5) -> action (-1, -1)
+    prior = TensorDict(
+        {"observation": torch.full((64, 2), 5.0), "action": torch.full((64, 2), -1.0)}, [64]
+    )
+    kwargs = {"counter": counter, "steps_per_round": STEPS, "beta": 0.5, "batch_size": 32}
+    history = run_dagger_rounds(art, env, policy, loss, rounds=1, epochs=30, prior=prior, **kwargs)
+    assert history[0]["buffer_size"] == 64 + STEPS * 16
+    far = TensorDict({"observation": torch.full((1, 2), 5.0)}, [1])
+    with torch.no_grad():
+        # every visited state is labelled +2 (the expert's push): only the prior pulls it down
+        assert (policy.learner(far)["action"] < 0).all()
+    # resumed with one more round: the checkpointed buffer holds the prior once
+    env2, counter2, policy2, loss2 = setup(seed=1)
+    kwargs["counter"] = counter2
+    history2 = run_dagger_rounds(
+        art, env2, policy2, loss2, rounds=2, epochs=2, prior=prior, **kwargs
+    )
+    assert history2[1]["buffer_size"] == 64 + 2 * STEPS * 16

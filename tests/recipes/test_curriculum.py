@@ -116,6 +116,8 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
     # the pipeline's outputs on the task (its config group, context keys, plots), not targets
     out = run("curriculum.py", tmp_path, f"task={task}")
     assert f"Curriculum on {task} (seed 0)" in out
+    # the task files' Step III: every Step I transition labelled by the model, a held choice
+    assert "[step3_mixture] prior: 400 Step I states" in out
     s1 = json.loads((tmp_path / "step1_free" / "done.json").read_text())
     s2 = json.loads((tmp_path / "step2_safeguard" / "done.json").read_text())
     s3 = json.loads((tmp_path / "step3_mixture" / "done.json").read_text())

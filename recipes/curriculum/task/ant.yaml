@@ -25,6 +25,12 @@ mixture:
   steps_per_round: 1000
   num_candidates: 64
   horizon: 10
+  # against missed switches (docs/design.md, "What the experts label"): SAFE labelled as soon
+  # as pi_free alone is predicted unsafe, a SAFE choice kept 3 more steps, and every Step I
+  # state labelled by the model trained on with DAgger's states
+  first_choice: committed
+  hold_steps: 3
+  prior_states: ${collector.total_frames}
 
 eval:
   episodes: 10
