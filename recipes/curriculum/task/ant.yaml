@@ -5,8 +5,8 @@ env:
   task: ant
   settings: ant
 
-collector:  # Step I: SAC on the free twin
-  total_frames: 300000
+collector:  # Step I: SAC on the free twin (at 220,000-350,000 steps it still stood: ~450 per episode)
+  total_frames: 600000
   init_random_frames: 10000
 
 planner:
@@ -30,7 +30,7 @@ mixture:
   # state labelled by the model trained on with DAgger's states
   first_choice: committed
   hold_steps: 3
-  prior_states: ${collector.total_frames}
+  prior_states: 100000  # of the 600,000: each DAgger round refits on them all
 
 eval:
   episodes: 10
