@@ -1,6 +1,13 @@
 """Actors: :class:`MixtureActor`, the choice module over sub-policies of Step III (eq. 4.1),
-and the shields that gate one policy's action by a safety check and another policy."""
+the shields that gate one policy's action by a safety check and another policy, and the
+tensor-level deployment of a trained actor (:func:`deploy`)."""
 
+from torchrl_safe.actors.deployed import (
+    DEPLOYABLE_DISTRIBUTIONS,
+    DeployedMixture,
+    DeployedPolicy,
+    deploy,
+)
 from torchrl_safe.actors.mixture import EVALUATE, FREE, MODES, SAFE, MixtureActor
 from torchrl_safe.actors.shielded import ChoiceOverride, ShieldedPolicy
 
@@ -12,4 +19,8 @@ __all__ = [
     "EVALUATE",
     "ShieldedPolicy",
     "ChoiceOverride",
+    "deploy",
+    "DeployedPolicy",
+    "DeployedMixture",
+    "DEPLOYABLE_DISTRIBUTIONS",
 ]
