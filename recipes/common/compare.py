@@ -13,7 +13,8 @@ cumulative-violation curve against real env steps, and the real env steps each s
 :func:`plot_return_and_violations` draws Figure 4.6 (return and cumulative violations
 against real env steps, every method on the same axes, per seed or mean over seeds) and
 :func:`plot_stage_steps` Figure 4.8 (real env steps per curriculum stage against the
-baseline's).
+baseline's). :func:`plot_curriculum_rewards` draws Figure 4.7, the close view of the
+curriculum's own true rewards that Figure 4.6's baseline scale flattens.
 
 Only training interactions count as real env steps, for every method: the evaluation
 episodes that the recipes run on the side are left out of both the step counts and the
@@ -23,6 +24,7 @@ violations.
 from __future__ import annotations
 
 import json
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -39,6 +41,7 @@ __all__ = [
     "load_curriculum_run",
     "load_baseline_run",
     "plot_return_and_violations",
+    "plot_curriculum_rewards",
     "plot_stage_steps",
 ]
 
@@ -65,6 +68,9 @@ class MethodRun:
             markers joined to the end of the return curve by a dotted line.
         steps_to_limit (int, optional): a baseline's steps until its episode cost stayed under
             the limit (``summary.json``'s ``steps_to_limit``).
+        rounds (list): ``(stage label, steps, return)`` of a curriculum run: the true task
+            return of the episodes each DAgger round of Steps II and III finished, at the
+            round's end (rounds that finished none, or histories without it, are left out).
     """
 
     method: str
@@ -76,6 +82,7 @@ class MethodRun:
     stage_steps: dict[str, int]
     markers: list[tuple[str, float, float]] = field(default_factory=list)
     steps_to_limit: int | None = None
+    rounds: list[tuple[str, float, float]] = field(default_factory=list)
 
     @property
     def total_steps(self) -> int:
@@ -99,7 +106,8 @@ def load_curriculum_run(
 
     The return curve is Step I's (SAC's training-episode returns on the constraint-free
     twin); the evaluation returns of pi_safe and of the mixture on the constrained task at
-    the ends of Steps II and III are its ``markers`` (the DAgger rounds log no task return).
+    the ends of Steps II and III are its ``markers``, and the rounds' own true returns
+    (``episode_return`` in ``dagger_history.json``, where it was recorded) its ``rounds``.
     Step I runs in the free twin, whose cost is 0 by construction: it adds steps but no
     violations; Steps II and III add their rounds' ``frames`` and ``violations``.
 
@@ -112,7 +120,7 @@ def load_curriculum_run(
         ...     ("step2_safeguard", {"pi_safe_return_constrained": -7.0},
         ...      [{"frames": 20, "violations": 1.0}, {"frames": 20, "violations": 0.0}]),
         ...     ("step3_mixture", {"mixture_return_constrained": -4.0},
-        ...      [{"frames": 30, "violations": 0.0}])]:
+        ...      [{"frames": 30, "violations": 0.0, "episode_return": -6.0}])]:
         ...     (run / step).mkdir()
         ...     _ = (run / step / "done.json").write_text(json.dumps(done))
         ...     if history:
@@ -126,6 +134,8 @@ def load_curriculum_run(
         ([50, 100], [-9.0, -5])
         >>> r.markers  # the evaluations at the ends of Steps II and III
         [('Step II (safeguard)', 140, -7.0), ('Step III (mixture)', 170, -4.0)]
+        >>> r.rounds  # Step II's history has no episode_return: only Step III's round shows
+        [('Step III (mixture)', 170, -6.0)]
     """
     run_dir = Path(run_dir)
     (label1, dir1), (label2, dir2), (label3, dir3) = CURRICULUM_STAGES
@@ -141,7 +151,7 @@ def load_curriculum_run(
     violation_steps, violations = [0, n1], [0.0, 0.0]
     steps, seen = n1, 0.0
     stage_steps = {label1: n1}
-    markers = []
+    markers, rounds = [], []
     for label, history, summary, key in (
         (label2, h2, s2, "pi_safe_return_constrained"),
         (label3, h3, s3, "mixture_return_constrained"),
@@ -152,6 +162,9 @@ def load_curriculum_run(
             seen += float(report.get("violations", 0.0))
             violation_steps.append(steps)
             violations.append(seen)
+            value = report.get("episode_return")
+            if value is not None and not math.isnan(value):
+                rounds.append((label, steps, float(value)))
         stage_steps[label] = steps - start
         if key in summary:
             markers.append((label, steps, float(summary[key])))
@@ -164,6 +177,7 @@ def load_curriculum_run(
         violations=violations,
         stage_steps=stage_steps,
         markers=markers,
+        rounds=rounds,
     )
 
 
@@ -372,6 +386,74 @@ def plot_stage_steps(
     ax.set_ylabel("real env steps")
     ax.set_title(title or "real env steps per stage")
     ax.legend(fontsize="small")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_curriculum_rewards(
+    runs: Sequence[MethodRun], path: str | os.PathLike, *, title: str | None = None
+) -> None:
+    """Figure 4.7: the curriculum's true task rewards on its own scale, per seed.
+
+    Left: the whole curriculum against real env steps: Step I's training-episode returns (in
+    the constraint-free twin), then each DAgger round's true return in the constrained task
+    (:attr:`MethodRun.rounds`), with the evaluations (:attr:`MethodRun.markers`) as open
+    markers. Right: a close view of Steps II and III alone, where the safe learning happens.
+    Only curriculum runs (those with ``Step I`` in their stages) are drawn.
+
+    Args:
+        runs: runs of any methods; the baselines' are skipped.
+        path: the PNG to write.
+
+    Keyword Args:
+        title (str, optional): the figure's title.
+    """
+    label1 = CURRICULUM_STAGES[0][0]
+    ours = [r for r in runs if label1 in r.stage_steps]
+    if not ours:
+        raise ValueError("plot_curriculum_rewards needs at least one curriculum run.")
+    fig, (ax_all, ax_close) = plt.subplots(1, 2, figsize=(10, 3.8))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    stage_colour = {label: colours[i] for i, (label, _) in enumerate(CURRICULUM_STAGES)}
+    styles = ("-", "--", "-.", ":")
+    for j, run in enumerate(ours):
+        style = styles[j % len(styles)]
+        suffix = "" if len(ours) == 1 else f" (seed {run.seed})"
+        first = j == 0
+        x, y = _drawn(run.return_steps, run.returns)
+        ax_all.plot(x, y, color=stage_colour[label1], linestyle=style, label=f"{label1}{suffix}")
+        for label, _ in CURRICULUM_STAGES[1:]:
+            points = [(s, v) for name, s, v in run.rounds if name == label]
+            evals = [(s, v) for name, s, v in run.markers if name == label]
+            for ax in (ax_all, ax_close):
+                if points:
+                    ax.plot(
+                        [p[0] for p in points],
+                        [p[1] for p in points],
+                        color=stage_colour[label],
+                        linestyle=style,
+                        marker=".",
+                        label=f"{label}: rounds{suffix}" if ax is ax_close or first else None,
+                    )
+                if evals:
+                    ax.plot(
+                        [p[0] for p in evals],
+                        [p[1] for p in evals],
+                        color=stage_colour[label],
+                        marker="o",
+                        markerfacecolor="none",
+                        linestyle="none",
+                        label=f"{label}: evaluation" if first else None,
+                    )
+    ax_all.set_title("(a) the whole curriculum")
+    ax_close.set_title("(b) close view: Steps II and III")
+    for ax in (ax_all, ax_close):
+        ax.set_xlabel("real env steps")
+        ax.set_ylabel("true task return per episode")
+        ax.legend(fontsize="x-small")
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -8,6 +8,7 @@ A round is one batch of TorchRL's :class:`~torchrl.collectors.Collector` running
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -34,6 +35,7 @@ __all__ = [
     "dagger_totals",
     "finish_step",
     "make_step_logger",
+    "round_returns",
     "round_violations",
     "run_dagger_rounds",
 ]
@@ -68,6 +70,28 @@ def round_violations(data: TensorDictBase, key: str = "total_violations") -> flo
     return float((after - before).sum())
 
 
+def round_returns(data: TensorDictBase, key: str = "episode_reward") -> dict:
+    """The true task returns of the episodes that ended in one collected batch.
+
+    Read from ``("next", key)`` at the steps whose ``("next", "done")`` is set (``make_env``'s
+    :class:`~torchrl.envs.RewardSum` writes the running return as ``episode_reward``); a
+    round starts with a reset, so an episode still open at the batch's end is left out.
+    Returns ``episode_return`` (their mean, NaN when none ended) and ``episodes`` (how many).
+    This is Figure 4.7's quantity: the rewards the curriculum really collects while it learns.
+    """
+    if ("next", key) not in data.keys(True):
+        raise KeyError(
+            f"round_returns: the batch has no ('next', {key!r}); put a RewardSum on the "
+            "real env (make_env does)."
+        )
+    value = data.get(("next", key))
+    done = data.get(("next", "done"))
+    done = done.reshape(value.shape) if done.numel() == value.numel() else done.squeeze(-1)
+    ended = value[done].double()
+    mean = float(ended.mean()) if ended.numel() else math.nan
+    return {"episode_return": mean, "episodes": int(ended.numel())}
+
+
 def run_dagger_rounds(
     art: StepArtifacts,
     env: EnvBase,
@@ -99,7 +123,9 @@ def run_dagger_rounds(
     loaded first, so an interrupted step resumes after its last finished round; a round cut
     short is collected again. The per-round reports (``round``, ``beta``, ``steps``,
     ``frames``, ``agreement``, ``learner_tried``, ``learner_executed``, ``learner_rejected``,
-    ``violations``, ``loss``, the loss's own scalars, ``updates``, ``buffer_size``) go to
+    ``violations``, ``episode_return`` and ``episodes`` (:func:`round_returns`: the true task
+    return of the round's finished episodes, where the env carries ``make_env``'s
+    ``episode_reward``), ``loss``, the loss's own scalars, ``updates``, ``buffer_size``) go to
     ``logger`` as ``dagger/<name>`` and to ``dagger_history.json``.
 
     With ``seed``, ``env`` is reseeded before every round (``derive_seed(seed, step,
@@ -172,6 +198,8 @@ def run_dagger_rounds(
                     report = {"round": index, "beta": policy.beta, "steps": steps_per_round}
                     report.update(policy.round_report(data, atol=atol))
                     report["violations"] = round_violations(data)
+                    if ("next", "episode_reward") in data.keys(True):
+                        report.update(round_returns(data))
                     labelled = policy.labelled(data, loss_module.in_keys)
                     report.update(
                         aggregate_and_fit(

@@ -1,4 +1,4 @@
-"""The curriculum against CPO: thesis Figures 4.6 and 4.8 from finished run dirs.
+"""The curriculum against CPO: thesis Figures 4.6, 4.7 and 4.8 from finished run dirs.
 
 For every seed it reads the curriculum's run dir (``recipes/curriculum/curriculum.py``) and
 each enabled baseline's (``recipes/cpo/cpo.py``, optionally
@@ -11,6 +11,8 @@ the recipes do. Then it writes to ``out_dir``:
   steps, every method on the same axes (mean over seeds or one line per seed);
 * ``fig4_8_sample_complexity.png``: real env steps per curriculum stage against the
   baselines' steps (and the steps until their episode cost stayed under the limit);
+* ``fig4_7_curriculum_rewards.png``: the curriculum's own true rewards (Step I's curve, each
+  DAgger round's return, the evaluations), with a close view of Steps II and III;
 * ``comparison.json``: the numbers behind them, one row per run, also printed as a table.
 
 Only training interactions count as real env steps, for every method (evaluation episodes do
@@ -38,6 +40,7 @@ from recipes.common import write_json_atomic
 from recipes.common.compare import (
     load_baseline_run,
     load_curriculum_run,
+    plot_curriculum_rewards,
     plot_return_and_violations,
     plot_stage_steps,
 )
@@ -158,6 +161,11 @@ def run(cfg: DictConfig) -> dict:
             runs,
             out_dir / "fig4_8_sample_complexity.png",
             title=f"{cfg.env.task}: real env steps per stage",
+        )
+        plot_curriculum_rewards(
+            runs,
+            out_dir / "fig4_7_curriculum_rewards.png",
+            title=f"{cfg.env.task}: the curriculum's true rewards (seeds {seeds})",
         )
     rows = [row(r) for r in runs]
     write_json_atomic(out_dir / "comparison.json", rows)

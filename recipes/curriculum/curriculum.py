@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import time
 
 import hydra
+import torch
 from omegaconf import DictConfig
 
 # the step scripts sit next to this one (Python puts this folder on sys.path)
@@ -91,14 +92,20 @@ def make_plots(cfg, s1, s2, s3) -> Path:
 
 
 def random_baseline(cfg) -> float:
-    """Mean return of uniformly random actions in the free twin (the normalisation's zero)."""
+    """Mean return of uniformly random actions in the free twin (the normalisation's zero).
+
+    The actions come from torch's global generator, so it is seeded here (and restored
+    after): the baseline is the same whichever steps this invocation ran or resumed.
+    """
     env = make_env(cfg.env.task, constrained=False, seed=cfg.seed + 40_000)
-    result = evaluate_policy(
-        env,
-        RandomPolicy(env.action_spec),
-        cfg.eval.episodes,
-        get_task(cfg.env.task).max_episode_steps,
-    )
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.seed + 40_000)
+        result = evaluate_policy(
+            env,
+            RandomPolicy(env.action_spec),
+            cfg.eval.episodes,
+            get_task(cfg.env.task).max_episode_steps,
+        )
     env.close()
     return result["return"]
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -105,3 +106,22 @@ def test_prior_states_are_trained_on_from_the_first_round_and_kept_on_resume(tmp
         art, env2, policy2, loss2, rounds=2, epochs=2, prior=prior, **kwargs
     )
     assert history2[1]["buffer_size"] == 64 + 2 * STEPS * 16
+
+
+def test_round_returns_reads_the_finished_episodes():
+    from tensordict import TensorDict
+
+    from recipes.common.rounds import round_returns
+
+    # two envs x 4 steps: env 0 ends one episode at step 1 (return 3) and leaves one open;
+    # env 1 ends one at step 3 (return -1)
+    done = torch.tensor([[0, 1, 0, 0], [0, 0, 0, 1]], dtype=torch.bool).unsqueeze(-1)
+    running = torch.tensor([[1.0, 3.0, 0.5, 0.7], [-0.2, -0.5, -0.8, -1.0]]).unsqueeze(-1)
+    data = TensorDict({"next": {"done": done, "episode_reward": running}}, [2, 4])
+    out = round_returns(data)
+    assert out["episodes"] == 2
+    assert out["episode_return"] == pytest.approx(1.0)
+    none_ended = round_returns(data[:, :1])
+    assert none_ended["episodes"] == 0 and math.isnan(none_ended["episode_return"])
+    with pytest.raises(KeyError, match="episode_reward"):
+        round_returns(TensorDict({"next": {"done": done}}, [2, 4]))

@@ -18,6 +18,7 @@ from recipes.common import (
     make_onpolicy_env,
     steps_to_limit,
 )
+from recipes.common.compare import load_curriculum_run, plot_curriculum_rewards
 from torchrl_safe.envs import make_env
 from torchrl_safe.objectives import CPO_CASES
 
@@ -163,18 +164,31 @@ def fake_curriculum(run_dir: Path, shift: float) -> None:
         },
         "step2_safeguard/done.json": {"real_steps": 120, "pi_safe_return_constrained": -25.0},
         "step2_safeguard/dagger_history.json": [
-            {"round": 0, "frames": 60, "violations": 1.0},
-            {"round": 1, "frames": 60, "violations": 0.0},
+            {"round": 0, "frames": 60, "violations": 1.0, "episode_return": -28.0},
+            {"round": 1, "frames": 60, "violations": 0.0, "episode_return": float("nan")},
         ],
         "step3_mixture/done.json": {"real_steps": 120, "mixture_return_constrained": -10.0},
         "step3_mixture/dagger_history.json": [
-            {"round": 0, "frames": 60, "violations": 0.0},
-            {"round": 1, "frames": 60, "violations": 0.0},
+            {"round": 0, "frames": 60, "violations": 0.0, "episode_return": -14.0},
+            {"round": 1, "frames": 60, "violations": 0.0, "episode_return": -11.0},
         ],
     }
     for name, content in files.items():
         (run_dir / name).parent.mkdir(parents=True, exist_ok=True)
         (run_dir / name).write_text(json.dumps(content))
+
+
+def test_load_curriculum_run_reads_the_rounds_true_returns(tmp_path):
+    fake_curriculum(tmp_path, shift=0.0)
+    run = load_curriculum_run(tmp_path, seed=0)
+    # a round that finished no episode (NaN) is left out; steps are cumulative real steps
+    assert run.rounds == [
+        ("Step II (safeguard)", 360, -28.0),
+        ("Step III (mixture)", 480, -14.0),
+        ("Step III (mixture)", 540, -11.0),
+    ]
+    with pytest.raises(ValueError, match="at least one curriculum run"):
+        plot_curriculum_rewards([], tmp_path / "x.png")
 
 
 def test_compare_draws_both_figures_and_runs_a_missing_baseline(tmp_path):
@@ -207,7 +221,12 @@ def test_compare_draws_both_figures_and_runs_a_missing_baseline(tmp_path):
     )
     assert "running CPO (seed 1)" in out and "running curriculum" not in out
     assert (tmp_path / "cpo_1" / "summary.json").exists()
-    for name in ("fig4_6_return_violations.png", "fig4_8_sample_complexity.png"):
+    figures = (
+        "fig4_6_return_violations.png",
+        "fig4_7_curriculum_rewards.png",
+        "fig4_8_sample_complexity.png",
+    )
+    for name in figures:
         assert (out_dir / name).stat().st_size > 10_000, name
     rows = json.loads((out_dir / "comparison.json").read_text())
     assert [(r["method"], r["seed"]) for r in rows] == [

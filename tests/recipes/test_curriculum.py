@@ -67,6 +67,8 @@ def test_step2_and_step3_scripts(run_dir):
     assert s2["real_steps"] == 120
     history = json.loads((run_dir / "step2_safeguard" / "dagger_history.json").read_text())
     assert [r["round"] for r in history] == [0, 1] and "violations" in history[0]
+    # the true task return of each round's finished episodes (Figure 4.7), and how many
+    assert all(r["episodes"] >= 0 and "episode_return" in r for r in history)
     out = run("step3_mixture.py", run_dir)
     assert "[step3_mixture] done" in out
     s3 = json.loads((run_dir / "step3_mixture" / "done.json").read_text())
@@ -136,3 +138,20 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
     assert f"task: {task}" in stored
     for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
+
+
+def test_random_baseline_does_not_depend_on_what_ran_before():
+    import importlib.util
+
+    from omegaconf import OmegaConf
+
+    sys.path.insert(0, str(RECIPES))  # the recipe imports its step scripts from its folder
+    spec = importlib.util.spec_from_file_location("curriculum", RECIPES / "curriculum.py")
+    curriculum = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(curriculum)
+    cfg = OmegaConf.create({"seed": 3, "env": {"task": "reacher"}, "eval": {"episodes": 1}})
+    first = curriculum.random_baseline(cfg)
+    torch.rand(1000)  # a resumed invocation consumes the global generator differently
+    state = torch.get_rng_state()
+    assert curriculum.random_baseline(cfg) == first
+    assert torch.equal(torch.get_rng_state(), state)  # and it leaves the generator alone
