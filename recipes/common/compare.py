@@ -446,6 +446,7 @@ def plot_curriculum_rewards(
                         linestyle="none",
                         label=f"{label}: evaluation" if first else None,
                     )
+    ax_close.xaxis.set_major_locator(plt.MaxNLocator(5))  # long step counts: fewer ticks
     ax_all.set_title("(a) the whole curriculum")
     ax_close.set_title("(b) close view: Steps II and III")
     for ax in (ax_all, ax_close):

@@ -13,7 +13,10 @@ planner:
   horizon: 10
   num_candidates: 500
   potential_coef: 1.0e-4
-  safety_margin: 0.02
+  # buffer-aware: a plan counts as predicted safe only if it keeps 0.5 m (the buffer's width)
+  # from the barriers; at 0.02 pi_safe let the torso drift through the buffer and the mixture
+  # violated on 189 of 5,000 evaluation steps (docs/results.md, "Ant, seed 0")
+  safety_margin: 0.5
   action_penalty: 1.0e-4  # returns lowered by lambda * sum |a|^2 (far from the buffers: stand)
 
 safeguard:
