@@ -109,7 +109,7 @@ def run_dagger_rounds(
     seed: int | None = None,
     tracked: Sequence[tuple[object, str]] = (),
     after_round: Callable[[int], dict] | None = None,
-    prior: TensorDictBase | None = None,
+    prior: TensorDictBase | Callable[[], TensorDictBase | None] | None = None,
 ) -> list[dict]:
     """Runs DAgger rounds on ``env`` until ``rounds`` are done, checkpointing after each one.
 
@@ -139,10 +139,18 @@ def run_dagger_rounds(
     ``prior``, if given, is a flat tensordict of labelled states (the entries
     ``policy.labelled`` writes) put in the buffer before round 0, so that every fit trains on
     them too: states the rounds may never visit, labelled by a cheaper rule. A resumed step
-    finds them in its checkpointed buffer.
+    finds them in its checkpointed buffer. ``prior`` may also be a function returning that
+    tensordict (or ``None``): it is then called only when the step starts afresh, so that a
+    resumed step does not label them again.
     """
     frames = steps_per_round * max(env.batch_size.numel(), 1)
-    extra = 0 if prior is None else prior.numel()
+    checkpoint = art.load_checkpoint()
+    if checkpoint is not None and "prior_size" in checkpoint:
+        extra = checkpoint["prior_size"]  # the prior is in the checkpointed buffer already
+    else:
+        if callable(prior):  # no checkpoint (or one written before prior_size): label now
+            prior = prior()
+        extra = 0 if prior is None else prior.numel()
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(
             rounds * frames + extra, **({"device": env.device} if env.device else {})
@@ -151,7 +159,6 @@ def run_dagger_rounds(
     params = [p for p in loss_module.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=1e-3)
     history: list[dict] = []
-    checkpoint = art.load_checkpoint()
     if checkpoint is not None:
         history = [dict(r) for r in checkpoint["history"]]
         policy.learner.load_state_dict(checkpoint["learner"])
@@ -232,6 +239,7 @@ def run_dagger_rounds(
                         "violation_counter": counter.state_dict(),
                         "torch_rng": torch.get_rng_state(),
                         "tracked": [getattr(owner, name) for owner, name in tracked],
+                        "prior_size": extra,
                     }
                 )
                 if index + 1 < rounds:

@@ -145,7 +145,8 @@ def run(cfg: DictConfig) -> dict:
         logger=logger,
         seed=cfg.seed,
         tracked=[(fallback, "fallback_calls")],
-        prior=choice_prior(cfg, STEP, model_env, pi_free, state_keys),
+        # labelled only when the step starts afresh: a resumed one has them in its buffer
+        prior=lambda: choice_prior(cfg, STEP, model_env, pi_free, state_keys),
         **dagger_settings(cfg.mixture),
     )
     art.save("choice.pt", choice.state_dict())

@@ -108,6 +108,31 @@ def test_prior_states_are_trained_on_from_the_first_round_and_kept_on_resume(tmp
     assert history2[1]["buffer_size"] == 64 + 2 * STEPS * 16
 
 
+def test_a_prior_given_as_a_function_is_labelled_only_when_starting_afresh(tmp_path):
+    from tensordict import TensorDict
+
+    art = StepArtifacts(tmp_path, "step")
+    env, counter, policy, loss = setup()
+    calls = []
+
+    def prior():
+        calls.append(1)
+        return TensorDict(
+            {"observation": torch.full((64, 2), 5.0), "action": torch.full((64, 2), -1.0)}, [64]
+        )
+
+    kwargs = {"counter": counter, "steps_per_round": STEPS, "beta": 0.5, "batch_size": 32}
+    history = run_dagger_rounds(art, env, policy, loss, rounds=1, epochs=2, prior=prior, **kwargs)
+    assert calls == [1] and history[0]["buffer_size"] == 64 + STEPS * 16
+    env2, counter2, policy2, loss2 = setup(seed=1)
+    kwargs["counter"] = counter2
+    history2 = run_dagger_rounds(
+        art, env2, policy2, loss2, rounds=2, epochs=2, prior=prior, **kwargs
+    )
+    # resumed: not labelled again, and the buffer (sized from the checkpoint) holds it once
+    assert calls == [1] and history2[1]["buffer_size"] == 64 + 2 * STEPS * 16
+
+
 def test_round_returns_reads_the_finished_episodes():
     from tensordict import TensorDict
 
