@@ -124,11 +124,11 @@ def baseline_table(runs: Path, seeds, name: str, task: str = "reacher") -> None:
     print_table(rows, title=f"\n{name} on {task}:")
 
 
-def ablation_tables(runs: Path, seeds) -> None:
+def ablation_tables(runs: Path, seeds, task: str = "reacher") -> None:
     """Figure 4.9's ablations, read from the curriculum run dirs they started from."""
     combined, alone, switch = [], [], []
-    for seed, s in summaries(runs, seeds, "reacher", "curriculum"):
-        run = runs / f"reacher_s{seed}"
+    for seed, s in summaries(runs, seeds, task, "curriculum"):
+        run = runs / f"{task}_s{seed}"
         curriculum = {
             "curriculum viol. (II+III)": s["violations_steps_2_3"],
             "curriculum eval viol. (mixture)": s["step3"]["eval_violations"],
@@ -173,9 +173,9 @@ def ablation_tables(runs: Path, seeds) -> None:
                     **curriculum,
                 }
             )
-    print_table(combined, title="\ncombined reward (Step II on task + w x field):")
-    print_table(alone, title="\nStep II alone:")
-    print_table(switch, title="\nPPO switch:")
+    print_table(combined, title=f"\n{task}, combined reward (Step II on task + w x field):")
+    print_table(alone, title=f"\n{task}, Step II alone:")
+    print_table(switch, title=f"\n{task}, PPO switch:")
 
 
 def main(argv=None):
@@ -188,8 +188,7 @@ def main(argv=None):
         curriculum_table(args.runs, args.seeds, task)
         baseline_table(args.runs, args.seeds, "cpo", task)
         baseline_table(args.runs, args.seeds, "ppol", task)
-    if "reacher" in args.tasks:
-        ablation_tables(args.runs, args.seeds)
+        ablation_tables(args.runs, args.seeds, task)  # where the ablations ran
 
 
 if __name__ == "__main__":
