@@ -413,3 +413,22 @@ def test_ablations_take_the_curriculum_task_group():
     cfg = load("ablations", "task=racecar")
     assert cfg.collector.total_frames == load("curriculum", "task=racecar").collector.total_frames
     assert "ablation" in cfg
+
+
+def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_value(tmp_path):
+    start(tmp_path, "step1_free")
+    start(tmp_path, "step2_safeguard", steps=["step1_free", "step2_safeguard"])
+    # as stored by the code before safeguard.prior_states existed
+    path = tmp_path / "step2_safeguard" / "config.yaml"
+    text = path.read_text()
+    assert "  prior_states: 0\n" in text
+    path.write_text(text.replace("  prior_states: 0\n", ""))
+    check_recipe_config(
+        load("curriculum", f"run_dir={tmp_path}"), recipe="curriculum", steps=CURRICULUM_STEPS
+    )  # the added key's default (0: no prior) is what that run did
+    with pytest.raises(ConfigError, match=r"safeguard.prior_states: 0 -> 100"):
+        check_recipe_config(
+            load("curriculum", f"run_dir={tmp_path}", "safeguard.prior_states=100"),
+            recipe="curriculum",
+            steps=CURRICULUM_STEPS,
+        )

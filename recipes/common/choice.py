@@ -12,7 +12,26 @@ from recipes.common.checkpoint import StepArtifacts, derive_seed
 from torchrl_safe.actors import FREE, SAFE
 from torchrl_safe.planners import PredictedSafety
 
-__all__ = ["choice_margin", "choice_prior"]
+__all__ = ["choice_margin", "choice_prior", "step1_states"]
+
+
+def step1_states(cfg: DictConfig, step: str, count: int, state_keys, *, option: str):
+    """``count`` states (``state_keys``) drawn without replacement from Step I's stored
+    transitions, the same ones for the same seed and ``step``; ``option`` names the config
+    key that asked for them, for the error when Step I kept no data."""
+    step1 = StepArtifacts(cfg.run_dir, "step1_free")
+    folder = step1.data_folder()
+    if folder is None:
+        raise FileNotFoundError(
+            f"{option}={count} labels Step I's transitions, but {step1.dir} holds "
+            f"no data_<n>/ folder (Step I keeps its last one); set {option}=0 or "
+            "run Step I again."
+        )
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size))
+    buffer.loads(folder)
+    generator = torch.Generator().manual_seed(derive_seed(cfg.seed, step, "prior"))
+    index = torch.randperm(len(buffer), generator=generator)[:count]
+    return buffer[index].select(*state_keys)
 
 
 def choice_margin(cfg: DictConfig) -> float:
@@ -38,19 +57,7 @@ def choice_prior(
     count = cfg.mixture.prior_states
     if not count:
         return None
-    step1 = StepArtifacts(cfg.run_dir, "step1_free")
-    folder = step1.data_folder()
-    if folder is None:
-        raise FileNotFoundError(
-            f"mixture.prior_states={count} labels Step I's transitions, but {step1.dir} holds "
-            "no data_<n>/ folder (Step I keeps its last one); set mixture.prior_states=0 or "
-            "run Step I again."
-        )
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size))
-    buffer.loads(folder)
-    generator = torch.Generator().manual_seed(derive_seed(cfg.seed, step, "prior"))
-    index = torch.randperm(len(buffer), generator=generator)[:count]
-    states = buffer[index].select(*state_keys)
+    states = step1_states(cfg, step, count, state_keys, option="mixture.prior_states")
     check = PredictedSafety(model_env, pi_free, cfg.mixture.horizon, choice_margin(cfg))
     labelled = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):

@@ -403,6 +403,7 @@ def check_stored_config(
     *,
     resume: str = "auto",
     store: str | None = None,
+    added: Mapping[str, Any] | None = None,
 ) -> None:
     """Compares ``cfg`` with the config stored by each step of ``steps`` in ``run_dir``.
 
@@ -427,6 +428,10 @@ def check_stored_config(
     Keyword Args:
         resume (str): one of :data:`RESUME_MODES`. Default ``"auto"``.
         store (str, optional): the step that starts now, whose config is stored.
+        added (mapping, optional): keys introduced after runs were made, each with the value
+            that does what the code did before it existed: a stored config that lacks such a
+            key reads as holding that value, so that a new option, off by default, does not
+            refuse the runs made before it.
 
     Examples:
         >>> import tempfile, warnings
@@ -470,6 +475,7 @@ def check_stored_config(
             continue
         if old is None:  # a run from before stored configs: nothing to compare with
             continue
+        old = {**{k: v for k, v in (added or {}).items() if k in new}, **old}
         lines = [
             f"{key}: {_show(old.get(key, _ABSENT))} -> {_show(new.get(key, _ABSENT))}"
             for key in sorted(old.keys() | new.keys())

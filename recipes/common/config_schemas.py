@@ -140,6 +140,7 @@ CURRICULUM = Schema(
         "safeguard.steps_per_round": COUNT,
         "safeguard.beta": UNIT,
         "safeguard.epochs": COUNT,
+        "safeguard.prior_states": integer(minimum=0),  # Step I states labelled by the expert
         "mixture.rounds": COUNT,
         "mixture.steps_per_round": COUNT,
         "mixture.num_candidates": COUNT,
@@ -400,6 +401,11 @@ STEP_KEYS = {
 }
 
 
+#: keys added after runs were made, with the value that behaves as the code did before them:
+#: a run stored without one of them resumes as if it held that value
+ADDED_KEYS = {"safeguard.prior_states": 0}
+
+
 def check_recipe_config(
     cfg: DictConfig, *, recipe: str, steps: Sequence[str] = (), store: str | None = None
 ) -> None:
@@ -432,7 +438,9 @@ def check_recipe_config(
     validate_config(cfg, SCHEMAS[recipe], recipe=recipe)
     if steps:
         keys = {step: STEP_KEYS[step] for step in steps}
-        check_stored_config(cfg.run_dir, cfg, keys, resume=cfg.resume, store=store)
+        check_stored_config(
+            cfg.run_dir, cfg, keys, resume=cfg.resume, store=store, added=ADDED_KEYS
+        )
 
 
 RECIPES_DIR = Path(__file__).resolve().parents[1]

@@ -10,10 +10,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
 from omegaconf import DictConfig
+from tensordict import TensorDictBase
 from torchrl._utils import timeit
 
 from recipes.common.checkpoint import StepArtifacts, derive_seed
+from recipes.common.choice import step1_states
 from recipes.common.evaluation import evaluate_policy, task_measures
 from recipes.common.model_env import load_step_inputs, make_model_env, make_safe_policy
 from recipes.common.rounds import (
@@ -27,7 +30,7 @@ from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import BCLoss, DAggerPolicy
 from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
 
-__all__ = ["SafeguardSetting", "make_expert", "num_elites", "train_safeguard"]
+__all__ = ["SafeguardSetting", "make_expert", "num_elites", "safeguard_prior", "train_safeguard"]
 
 #: the rollout entries kept for the figures (positions, context, what happened)
 ROLLOUT_KEYS = (
@@ -92,6 +95,31 @@ def make_expert(cfg: DictConfig, model_env, proposal) -> OpenLoopPlanner:
     )
 
 
+def safeguard_prior(
+    cfg: DictConfig, step: str, expert: OpenLoopPlanner, state_keys, *, chunk: int = 64
+) -> TensorDictBase | None:
+    """``safeguard.prior_states`` of Step I's states labelled with the expert's action: one
+    plan of Step II's planner from each state (``expert.planner``, its closed-loop planning:
+    no open-loop queue across unrelated states). ``None`` when the option is 0 (the thesis:
+    DAgger's states only).
+
+    As Step III's prior does for the choice, this gives pi_safe states that four DAgger
+    rounds rarely visit (Step I drove everywhere, obstacles and starts included), labelled by
+    the same expert; they cost planner calls, no real steps.
+    """
+    count = cfg.safeguard.prior_states
+    if not count:
+        return None
+    states = step1_states(cfg, step, count, state_keys, option="safeguard.prior_states")
+    labelled = []
+    with torch.no_grad():
+        for part in states.split(chunk):  # chunk x num_candidates imagined rollouts per call
+            labelled.append(expert.planner(part.clone()).select(*state_keys, "action"))
+    prior = torch.cat(labelled)
+    print(f"[{step}] prior: {prior.numel()} Step I states labelled by the expert")
+    return prior
+
+
 def train_safeguard(cfg: DictConfig, art: StepArtifacts, setting: SafeguardSetting) -> dict:
     """Runs (or resumes) DAgger into pi_safe in ``art``'s folder and returns the summary.
 
@@ -129,16 +157,20 @@ def train_safeguard(cfg: DictConfig, art: StepArtifacts, setting: SafeguardSetti
     settings = dagger_settings(cfg.safeguard)
     if setting.rounds is not None:
         settings["rounds"] = setting.rounds
+    loss = BCLoss(pi_safe)
+    state_keys = [key for key in loss.in_keys if key != "action"]
     history = run_dagger_rounds(
         art,
         real_env,
         dagger,
-        BCLoss(pi_safe),
+        loss,
         counter=real_env.transform[-1],
         logger=logger,
         seed=cfg.seed,
         tracked=[(expert, "planned_calls"), (expert, "open_loop_calls")],
         after_round=after_round,
+        # labelled only when the step starts afresh: a resumed one has them in its buffer
+        prior=lambda: safeguard_prior(cfg, art.step, expert, state_keys),
         **settings,
     )
     if setting.eval_every_round:

@@ -60,6 +60,7 @@ planner:
 safeguard:  # Step II: DAgger into pi_safe
   beta: 0.5           # probability that the expert acts in round i is beta**i
   epochs: 20
+  prior_states: 0     # Step I states labelled by the expert's plan, trained on with DAgger's (0: the thesis)
 
 mixture:  # Step III: choice imitation
   safety_weight: 1.0  # reward = task_reward + weight * potential field

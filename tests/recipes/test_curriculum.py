@@ -25,6 +25,7 @@ TINY = [
     "safeguard.rounds=2",
     "safeguard.steps_per_round=60",
     "safeguard.epochs=2",
+    "safeguard.prior_states=50",  # Step I states labelled by the expert (off by default)
     "mixture.rounds=2",
     "mixture.steps_per_round=60",
     "mixture.num_candidates=8",
@@ -63,10 +64,13 @@ def test_step1_interrupted_then_resumed_keeps_every_transition(run_dir):
 def test_step2_and_step3_scripts(run_dir):
     out = run("step2_safeguard.py", run_dir)
     assert "[step2_safeguard] done" in out
+    # Step I states labelled by the expert's plans, in the buffer before round 0's states
+    assert "[step2_safeguard] prior: 50 Step I states labelled by the expert" in out
     s2 = json.loads((run_dir / "step2_safeguard" / "done.json").read_text())
     assert s2["real_steps"] == 120
     history = json.loads((run_dir / "step2_safeguard" / "dagger_history.json").read_text())
     assert [r["round"] for r in history] == [0, 1] and "violations" in history[0]
+    assert [r["buffer_size"] for r in history] == [50 + 60, 50 + 120]
     # the true task return of each round's finished episodes (Figure 4.7), and how many
     assert all(r["episodes"] >= 0 and "episode_return" in r for r in history)
     out = run("step3_mixture.py", run_dir)
