@@ -168,6 +168,20 @@ class TestPotentialFieldReward:
         torch.testing.assert_close(out["safety_reward"], field)
 
     @pytest.mark.parametrize("batch", BATCHES)
+    @pytest.mark.parametrize("distance_extra", [(), (1,)])
+    def test_add_mode_unit_weight_is_exact(self, batch, distance_extra):
+        # weight 1 (the default) takes a plain sum: the same bits as task + 1 * field
+        t = PotentialFieldReward(0.1, mode="add")
+        root, next_td = transition(batch, distance_extra)
+        task = next_td["reward"].clone()
+        out = t._step(root, next_td)
+        assert out["safety_reward"].shape == out["reward"].shape == (*batch, 1)
+        assert torch.equal(out["reward"], torch.add(task, out["safety_reward"], alpha=1.0))
+        assert torch.equal(
+            out["safety_reward"], t.field(out["constraint_distance"]).reshape(task.shape)
+        )
+
+    @pytest.mark.parametrize("batch", BATCHES)
     def test_transform_compose(self, batch):
         t = Compose(PotentialFieldReward(0.1, mode="add"))
         root, next_td = transition(batch)

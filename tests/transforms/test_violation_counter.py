@@ -157,6 +157,28 @@ class TestViolationCounter:
         assert total[..., -1].sum() > 0
         torch.testing.assert_close(env.transform[1].total_violations, total[..., -1])
 
+    def test_written_totals_are_not_the_buffer(self):
+        # each step writes a fresh tensor: stacked rollouts keep every step's value, and no
+        # write into an entry (a partial reset's in-place merge, a user) reaches the buffer
+        env = TransformedEnv(make_point_mass((2,)), pipeline())
+        env.set_seed(0)
+        counter = env.transform[1]
+        td = env.reset()
+        written = []
+        for _ in range(6):
+            td = env.step(up_policy(td))
+            written.append(td["next", "total_violations"])
+            td = td["next"]
+        buffer = counter.total_violations
+        assert all(
+            w.untyped_storage().data_ptr() != buffer.untyped_storage().data_ptr() for w in written
+        )
+        assert torch.equal(torch.stack(written, -1)[..., -1], buffer)
+        assert (torch.stack(written, -1).diff(dim=-1) >= 0).all() and buffer.sum() > 0
+        before = buffer.clone()
+        written[-1].zero_()
+        assert torch.equal(counter.total_violations, before)
+
     def test_partial_reset(self):
         env = TransformedEnv(make_point_mass((2, 4)), pipeline())
         env.set_seed(0)

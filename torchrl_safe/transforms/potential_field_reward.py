@@ -216,19 +216,23 @@ class PotentialFieldReward(Transform):
         if task is None:
             raise missing_key(self, task_key, td)
         distance = per_element(distance, td.batch_size, self._in_key, self)
-        if distance.shape != task.shape:
-            # [*B] distances against [*B, 1] rewards: viewed in the reward's shape (unsqueeze
-            # is the cheaper view for that common case)
-            if task.shape[-1:] == (1,) and task.shape[:-1] == distance.shape:
-                distance = distance.unsqueeze(-1)
-            else:
-                distance = distance.reshape(task.shape)
         # computed in the reward's dtype (the no-op cast is skipped)
         if distance.dtype != task.dtype:
             distance = distance.to(task.dtype)
         safety = self.field(distance)
+        shape = task.shape
+        if safety.shape != shape:
+            # [*B] distances against [*B, 1] rewards: the field is viewed in the reward's shape
+            # (unsqueeze is the cheaper view for that common case)
+            if shape[-1:] == (1,) and shape[:-1] == safety.shape:
+                safety = safety.unsqueeze(-1)
+            else:
+                safety = safety.reshape(shape)
         if self.mode == "replace":
             reward = safety
+        elif self.weight == 1.0:
+            # task + 1 * field: the same values as torch.add(..., alpha=1), a cheaper call
+            reward = task + safety
         else:
             # one fused kernel for task + w * field
             reward = torch.add(task, safety, alpha=self.weight)

@@ -10,7 +10,13 @@ from tensordict.utils import NestedKey
 from torchrl.data import Bounded, Categorical, Composite
 from torchrl.envs.transforms import Transform
 
-from torchrl_safe._utils import check_bool, check_finite, check_nested_key, read_key
+from torchrl_safe._utils import (
+    check_bool,
+    check_finite,
+    check_nested_key,
+    missing_key,
+    read_key,
+)
 from torchrl_safe.transforms._utils import (
     ScalarTensors,
     check_not_nan,
@@ -231,7 +237,12 @@ class ViolationCounter(Transform):
 
     # -- computation -----------------------------------------------------------------------
     def _violation(self, td: TensorDictBase) -> torch.Tensor:
-        value = per_element(read_key(td, self._in_key, self), td.batch_size, self._in_key, self)
+        return self._flags(read_key(td, self._in_key, self), td.batch_size)
+
+    def _flags(self, value: torch.Tensor, batch_size: torch.Size) -> torch.Tensor:
+        """The violation flags of ``value``, the entry read from ``in_key``."""
+        if value.shape != batch_size:
+            value = per_element(value, batch_size, self._in_key, self)
         # a cached 0-d threshold: a Python number would be wrapped anew on every step
         threshold = self._scalars.get(self.threshold, value)
         if self.use_cost:
@@ -259,18 +270,20 @@ class ViolationCounter(Transform):
         super().reset_parent()
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        try:
-            violation = self._violation(next_tensordict)
-        except KeyError:
+        # the hot path of every real step: four tensor ops and three writes, so the Python
+        # around them is kept flat (no helper layers between the read and the counts)
+        value = next_tensordict.get(self._in_key, None)
+        if value is None:
             # TorchRL's missing tolerance: skip instead of failing (checked only on a miss)
             if self.missing_tolerance:
                 return next_tensordict
-            raise
+            raise missing_key(self, self._in_key, next_tensordict)
         batch_size = next_tensordict.batch_size
+        violation = self._flags(value, batch_size)
         previous = tensordict.get(self._episode_key, None)
         # bool + int64 promotes to int64: no separate cast of the flags is needed
         if previous is None:
-            episode = violation.to(torch.int64)
+            episode = violation.long()
         else:
             if previous.shape != batch_size:
                 previous = previous.reshape(batch_size)
@@ -280,9 +293,11 @@ class ViolationCounter(Transform):
         if total.shape != batch_size:
             total = self._total_for(batch_size, violation.device)
         if total.device == violation.device:
-            total.add_(violation)
-            # a copy: the buffer keeps changing and a rollout stacks the entries of every step
-            written = total.clone()
+            # a new tensor is written (a rollout stacks the entries of every step) and copied
+            # into the buffer, which stays private to the counter; a same-dtype copy_ is
+            # cheaper than the mixed-dtype in-place add and clone it replaces
+            written = total + violation
+            total.copy_(written)
         else:
             total.add_(violation.to(total.device))
             written = total.to(violation.device)
