@@ -5,33 +5,13 @@ from __future__ import annotations
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from recipes.common.checkpoint import StepArtifacts, derive_seed
+from recipes.common.model_env import step1_states
 from torchrl_safe.actors import FREE, SAFE
 from torchrl_safe.planners import PredictedSafety
 
-__all__ = ["choice_margin", "choice_prior", "step1_states"]
-
-
-def step1_states(cfg: DictConfig, step: str, count: int, state_keys, *, option: str):
-    """``count`` states (``state_keys``) drawn without replacement from Step I's stored
-    transitions, the same ones for the same seed and ``step``; ``option`` names the config
-    key that asked for them, for the error when Step I kept no data."""
-    step1 = StepArtifacts(cfg.run_dir, "step1_free")
-    folder = step1.data_folder()
-    if folder is None:
-        raise FileNotFoundError(
-            f"{option}={count} labels Step I's transitions, but {step1.dir} holds "
-            f"no data_<n>/ folder (Step I keeps its last one); set {option}=0 or "
-            "run Step I again."
-        )
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size))
-    buffer.loads(folder)
-    generator = torch.Generator().manual_seed(derive_seed(cfg.seed, step, "prior"))
-    index = torch.randperm(len(buffer), generator=generator)[:count]
-    return buffer[index].select(*state_keys)
+__all__ = ["choice_margin", "choice_prior"]
 
 
 def choice_margin(cfg: DictConfig) -> float:

@@ -5,9 +5,10 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, TransformedEnv
 
-from recipes.common.checkpoint import StepArtifacts
+from recipes.common.checkpoint import StepArtifacts, derive_seed
 from recipes.common.factories import (
     make_dynamics_model,
     make_policy_network,
@@ -17,7 +18,14 @@ from recipes.common.factories import (
 from torchrl_safe.envs import LearnedModelEnv, TaskSpec, get_task, make_constraint, make_env
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
 
-__all__ = ["StepInputs", "load_step1", "load_step_inputs", "make_model_env", "make_safe_policy"]
+__all__ = [
+    "StepInputs",
+    "load_step1",
+    "load_step_inputs",
+    "make_model_env",
+    "make_safe_policy",
+    "step1_states",
+]
 
 
 def policy_keys(task: TaskSpec) -> list[str]:
@@ -71,6 +79,25 @@ def load_step1(cfg, env: EnvBase):
     model.load_state_dict(art.load("dynamics.pt"))
     model.eval()
     return actor, model, art.summary()
+
+
+def step1_states(cfg, step: str, count: int, state_keys, *, option: str):
+    """``count`` states (``state_keys``) drawn without replacement from Step I's stored
+    transitions, the same ones for the same seed and ``step``; ``option`` names the config
+    key that asked for them, for the error when Step I kept no data."""
+    step1 = StepArtifacts(cfg.run_dir, "step1_free")
+    folder = step1.data_folder()
+    if folder is None:
+        raise FileNotFoundError(
+            f"{option}={count} labels Step I's transitions, but {step1.dir} holds "
+            f"no data_<n>/ folder (Step I keeps its last one); set {option}=0 or "
+            "run Step I again."
+        )
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size))
+    buffer.loads(folder)
+    generator = torch.Generator().manual_seed(derive_seed(cfg.seed, step, "prior"))
+    index = torch.randperm(len(buffer), generator=generator)[:count]
+    return buffer[index].select(*state_keys)
 
 
 class StepInputs(NamedTuple):

@@ -97,7 +97,7 @@ def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
     return write_text_atomic(path, json.dumps(obj, indent=1, default=float))
 
 
-def _finished(data: TensorDictBase, key) -> list[float]:
+def finished_values(data: TensorDictBase, key) -> list[float]:
     """``("next", key)`` at the steps that end an episode, in row-major order, as floats."""
     done = data.get(("next", "done"))
     value = data.get(("next", key))
@@ -160,8 +160,8 @@ class OnPolicyCurve:
             dict: ``batch``, ``steps``, ``return`` (``None`` if no episode ended),
             ``episode_cost``, ``episodes``, ``cumulative_violations`` and ``extra``'s entries.
         """
-        returns = _finished(data, "episode_reward")
-        costs = _finished(data, "episode_cost")
+        returns = finished_values(data, "episode_reward")
+        costs = finished_values(data, "episode_cost")
         total = data.get(("next", "total_violations"))
         time_dim = data.batch_size[-1] if data.batch_dims else 1
         self.cumulative_violations = float(total.reshape(-1, time_dim)[:, -1].sum())

@@ -24,6 +24,7 @@ from torchrl.envs.utils import ExplorationType
 from recipes.common.checkpoint import DamagedRunError, StepArtifacts, derive_seed
 from recipes.common.factories import log_metrics, make_logger
 from recipes.common.faults import fault_point
+from recipes.common.onpolicy_curve import finished_values
 from torchrl_safe.imitation import DAggerPolicy, aggregate_and_fit
 from torchrl_safe.transforms import ViolationCounter
 
@@ -84,12 +85,9 @@ def round_returns(data: TensorDictBase, key: str = "episode_reward") -> dict:
             f"round_returns: the batch has no ('next', {key!r}); put a RewardSum on the "
             "real env (make_env does)."
         )
-    value = data.get(("next", key))
-    done = data.get(("next", "done"))
-    done = done.reshape(value.shape) if done.numel() == value.numel() else done.squeeze(-1)
-    ended = value[done].double()
-    mean = float(ended.mean()) if ended.numel() else math.nan
-    return {"episode_return": mean, "episodes": int(ended.numel())}
+    ended = finished_values(data, key)
+    mean = sum(ended) / len(ended) if ended else math.nan
+    return {"episode_return": mean, "episodes": len(ended)}
 
 
 def run_dagger_rounds(

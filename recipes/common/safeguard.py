@@ -16,9 +16,13 @@ from tensordict import TensorDictBase
 from torchrl._utils import timeit
 
 from recipes.common.checkpoint import StepArtifacts, derive_seed
-from recipes.common.choice import step1_states
 from recipes.common.evaluation import evaluate_policy, task_measures
-from recipes.common.model_env import load_step_inputs, make_model_env, make_safe_policy
+from recipes.common.model_env import (
+    load_step_inputs,
+    make_model_env,
+    make_safe_policy,
+    step1_states,
+)
 from recipes.common.rounds import (
     dagger_settings,
     dagger_totals,
