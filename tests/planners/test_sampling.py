@@ -15,7 +15,12 @@ from torchrl.envs import TransformedEnv
 from torchrl.modules.planners import CEMPlanner
 
 from torchrl_safe.envs import LearnedModelEnv
-from torchrl_safe.planners import SAMPLING_DISTRIBUTIONS, RandomShootingPlanner, colored_noise
+from torchrl_safe.planners import (
+    SAMPLING_DISTRIBUTIONS,
+    RandomShootingPlanner,
+    colored_noise,
+    colored_noise_map,
+)
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
 
 HORIZON, CANDIDATES, EPISODE, REACHED = 25, 600, 80, 0.25
@@ -121,6 +126,29 @@ def test_colored_noise_is_unit_variance_and_correlated_in_time():
     a = colored_noise((4,), 6, 1.0)
     torch.manual_seed(3)
     assert torch.equal(a, colored_noise((4,), 6, 1.0))
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 5, 10, 11])
+@pytest.mark.parametrize("beta", [0.0, 1.0, 2.0])
+def test_colored_noise_map_is_the_inverse_fft_of_the_scaled_spectrum(horizon, beta):
+    # z @ M against the spectrum built from the same components and transformed by irfft
+    z = torch.randn(64, horizon, dtype=torch.float64)
+    freqs = torch.fft.rfftfreq(horizon, dtype=torch.float64)
+    freqs[0] = 1.0 / horizon
+    amplitude = freqs.pow(-beta / 2)
+    count = freqs.numel()
+    imaginary = count - 2 if horizon % 2 == 0 else count - 1
+    spectrum = torch.complex(z[:, :count] * amplitude, torch.zeros(64, count, dtype=torch.float64))
+    spectrum[:, 1 : 1 + imaginary] += 1j * z[:, count:] * amplitude[1 : 1 + imaginary]
+    signal = torch.fft.irfft(spectrum, n=horizon)
+    # each entry's variance: (a_0^2 + 4 x the paired a_j^2 + the Nyquist a^2) / k^2
+    paired = amplitude[1 : 1 + imaginary]
+    nyquist = amplitude[-1:] if horizon % 2 == 0 and horizon > 1 else amplitude[:0]
+    variance = (amplitude[0] ** 2 + 4 * paired.pow(2).sum() + nyquist.pow(2).sum()) / horizon**2
+    m = colored_noise_map(horizon, beta, torch.float64)
+    torch.testing.assert_close(z @ m, signal / variance.sqrt())
+    torch.testing.assert_close(m.pow(2).sum(0), torch.ones(horizon, dtype=torch.float64))
+    assert colored_noise_map(horizon, beta) is colored_noise_map(horizon, beta)  # cached
 
 
 @pytest.mark.parametrize(

@@ -22,6 +22,7 @@ from torchrl_safe.planners.random_shooting import (
     SAMPLING_DISTRIBUTIONS,
     RandomShootingPlanner,
     colored_noise,
+    colored_noise_map,
 )
 from torchrl_safe.planners.shield import FallbackPlanner, OpenLoopPlanner, PredictedSafety
 
@@ -34,6 +35,7 @@ __all__ = [
     "PLAN_ENTRIES",
     "SAMPLING_DISTRIBUTIONS",
     "colored_noise",
+    "colored_noise_map",
     "rank_safe_first",
     "best_candidate",
     "NonFinitePlanError",

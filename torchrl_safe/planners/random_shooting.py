@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -24,6 +26,7 @@ __all__ = [
     "PLAN_ENTRIES",
     "SAMPLING_DISTRIBUTIONS",
     "colored_noise",
+    "colored_noise_map",
 ]
 
 #: the entries a planner writes under its ``plan_key`` (the package's data contract).
@@ -31,6 +34,44 @@ PLAN_ENTRIES = ("actions", "return", "min_distance", "observations")
 
 #: how :class:`RandomShootingPlanner` draws its candidate action sequences.
 SAMPLING_DISTRIBUTIONS = ("uniform", "gaussian", "colored")
+
+
+@functools.lru_cache(maxsize=64)
+def colored_noise_map(
+    horizon: int, beta: float, dtype: torch.dtype = torch.float32
+) -> torch.Tensor:
+    """The ``[horizon, horizon]`` matrix :math:`M` with which ``z @ M`` is :func:`colored_noise`.
+
+    A real signal of length :math:`k` has :math:`k` free spectral components: the real parts
+    of its ``k // 2 + 1`` frequencies and the imaginary parts of all but the constant term (and,
+    for an even :math:`k`, the Nyquist term). Row :math:`c` of :math:`M` is the inverse real
+    FFT of component :math:`c` alone, scaled by the spectrum's amplitude :math:`f^{-\\beta/2}`;
+    since the inverse FFT is linear, ``z @ M`` for standard-normal ``z [..., k]`` is the
+    spectrum of iid Gaussian components with that amplitude, transformed back, exactly as
+    drawing the spectrum and calling ``irfft``: one small matrix product per call instead of
+    a complex FFT per sequence (the FFT of many short sequences was the largest cost of a
+    planner's sampling). The columns are scaled to unit variance. Cached per ``(horizon, beta,
+    dtype)``; callers must not modify the result.
+
+    Examples:
+        >>> m = colored_noise_map(4, 2.0)
+        >>> m.shape, torch.allclose(m.pow(2).sum(0), torch.ones(4))
+        (torch.Size([4, 4]), True)
+    """
+    freqs = torch.fft.rfftfreq(horizon, dtype=torch.float64)
+    freqs[0] = 1.0 / horizon  # the lowest frequency stands in for the constant term
+    amplitude = freqs.pow(-beta / 2.0)
+    count = freqs.numel()
+    # the constant term (and, for an even horizon, the Nyquist term) of a real signal is real
+    imaginary = range(1, count - 1 if horizon % 2 == 0 else count)
+    spectra = torch.zeros(horizon, count, dtype=torch.complex128)
+    spectra[torch.arange(count), torch.arange(count)] = amplitude.to(torch.complex128)
+    for row, j in enumerate(imaginary, start=count):
+        spectra[row, j] = 1j * amplitude[j]
+    signals = torch.fft.irfft(spectra, n=horizon)  # [component, time]
+    # every time step has the same variance (the sum of the squared column): scale it to 1
+    signals = signals / signals.pow(2).sum(0).mean().sqrt()
+    return signals.to(dtype)
 
 
 def colored_noise(shape: torch.Size | tuple, horizon: int, beta: float) -> torch.Tensor:
@@ -41,8 +82,9 @@ def colored_noise(shape: torch.Size | tuple, horizon: int, beta: float) -> torch
     ``beta=2`` is close to a random walk, so that consecutive actions of a sequence are
     correlated and the sequence does not average out over the horizon. Each entry has mean 0
     and variance 1 exactly (the spectrum is rescaled by its variance); frequencies below
-    ``1 / horizon`` are raised to it. Drawn with the global torch generator (``torch.randn``),
-    so ``torch.manual_seed`` makes it reproducible.
+    ``1 / horizon`` are raised to it. Drawn as ``horizon`` standard-normal spectral components
+    per sequence mapped to time by :func:`colored_noise_map`, with the global torch generator
+    (``torch.randn``), so ``torch.manual_seed`` makes it reproducible.
 
     Examples:
         >>> _ = torch.manual_seed(0)
@@ -53,23 +95,7 @@ def colored_noise(shape: torch.Size | tuple, horizon: int, beta: float) -> torch
         >>> bool(torch.corrcoef(x[:, :2].T)[0, 1] > 0.5)
         True
     """
-    freqs = torch.fft.rfftfreq(horizon)
-    freqs[0] = 1.0 / horizon  # the lowest frequency stands in for the constant term
-    amplitude = freqs.pow(-beta / 2.0)
-    real = torch.randn(*shape, freqs.numel()) * amplitude
-    imag = torch.randn(*shape, freqs.numel()) * amplitude
-    # the constant term (and, for an even horizon, the Nyquist term) of a real signal is real
-    imag[..., 0] = 0.0
-    paired = amplitude[1:]
-    if horizon % 2 == 0:
-        imag[..., -1] = 0.0
-        paired, nyquist = amplitude[1:-1], amplitude[-1:]
-    else:
-        nyquist = amplitude[:0]
-    # variance of each entry of irfft: (a_0^2 + 4 sum of the paired a_j^2 + a_nyq^2) / k^2
-    variance = (amplitude[0] ** 2 + 4 * paired.pow(2).sum() + nyquist.pow(2).sum()) / horizon**2
-    noise = torch.fft.irfft(torch.complex(real, imag), n=horizon)
-    return noise / variance.sqrt()
+    return torch.randn(*shape, horizon) @ colored_noise_map(int(horizon), float(beta))
 
 
 def expand_candidates(
@@ -363,8 +389,9 @@ class RandomShootingPlanner(MPCPlannerBase):
         self.out_keys = [*self.out_keys, *plan_out_keys(plan_key, PLAN_ENTRIES)]
 
     # -- candidate actions ------------------------------------------------------------------
-    def _action_box(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The action spec's centre and width (refusing a spec without finite bounds)."""
+    def _action_box(self) -> tuple[torch.Tensor, ...]:
+        """The action spec's low, high, centre and ``sampling_std`` x width (refusing a spec
+        without finite bounds)."""
         space = getattr(self.action_spec, "space", None)
         low, high = getattr(space, "low", None), getattr(space, "high", None)
         if low is None or high is None or not bool(torch.isfinite(high - low).all()):
@@ -373,7 +400,7 @@ class RandomShootingPlanner(MPCPlannerBase):
                 f"high) to centre and scale its samples; got {type(self.action_spec).__name__}."
                 " Use sampling='uniform' for this spec."
             )
-        return (low + high) / 2, high - low
+        return low, high, (low + high) / 2, self.sampling_std * (high - low)
 
     def _sample_actions(self, batch: torch.Size) -> torch.Tensor:
         """``[*B, N, k, *A]`` sequences from the ``sampling`` distribution, in the spec."""
@@ -388,9 +415,11 @@ class RandomShootingPlanner(MPCPlannerBase):
                 (*shape[:-1], *action_shape), self.planning_horizon, self.noise_beta
             )
             noise = noise.movedim(-1, len(batch) + 1)
-        centre, width = self._box
+        low, high, centre, scale = self._box
         noise = noise.to(device=centre.device, dtype=centre.dtype)
-        return self.action_spec.project(centre + self.sampling_std * width * noise)
+        # the spec's projection is this clamp, after a bounds check of every entry that costs
+        # as much again on N x k actions
+        return torch.clamp(centre + scale * noise, low, high)
 
     def _proposal_action(self, td: TensorDictBase) -> torch.Tensor:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
