@@ -576,3 +576,101 @@ def test_copying_or_pickling_a_deployed_module_is_refused():
             copy.deepcopy(deployed)
         with pytest.raises(TypeError, match="cannot be pickled or copied"):
             pickle.dumps(deployed)
+
+
+def select(choice, actions):
+    # the action of the chosen sub-policy, per element, by indexing
+    stacked = torch.stack(actions, -2)  # [*B, n, *action_shape]
+    index = choice[..., None, None].expand(*choice.shape, 1, stacked.shape[-1])
+    return stacked.gather(-2, index).squeeze(-2)
+
+
+def exact(action, expected, evaluate, batch):
+    if evaluate == "chosen" and batch:
+        # each sub-policy runs on its part of the batch, where a matrix product of other
+        # sizes may round differently
+        torch.testing.assert_close(action, expected)
+    else:
+        assert torch.equal(action, expected)
+
+
+@pytest.mark.parametrize("evaluate", ["all", "chosen"])
+@pytest.mark.parametrize("batch", BATCHES, ids=str)
+def test_the_mixture_runs_its_networks_on_one_concatenation_exactly(batch, evaluate):
+    # the choice MLP, pi_free and pi_safe read the same keys with the same event dims: the
+    # mixture concatenates the inputs once and runs the three networks on it, and selects
+    # with where; the actions are exactly those of the sub-policies deployed alone
+    mixture = make_mixture(evaluate=evaluate)
+    deployed = deploy(mixture, return_choice=True)
+    for seed in range(3):
+        x = inputs(batch, seed)
+        with torch.no_grad():
+            action, choice = deployed(x)
+            logits = deployed.choice(x)
+            actions = [policy(x) for policy in deployed.policies]
+        assert torch.equal(choice, logits.argmax(-1))
+        exact(action, select(choice, actions), evaluate, batch)
+        torch.testing.assert_close(action, deterministic(mixture, td_of(x, batch))["action"])
+
+
+@pytest.mark.parametrize("evaluate", ["all", "chosen"])
+@pytest.mark.parametrize("batch", BATCHES, ids=str)
+def test_networks_over_other_inputs_run_on_their_own(batch, evaluate):
+    # three sub-policies: one over all keys, one with derived features (its concatenation
+    # is its own), one over a subset of the keys (another concatenation); a stacked
+    # selection over three
+    torch.manual_seed(0)
+    over_two = MultiInputMLP(
+        [1, 1], out_features=ACT, num_cells=[8], activation_class=nn.Tanh, in_features=6
+    )
+    policies = [
+        make_pi_safe(),
+        make_pi_safe_with_features(),
+        TensorDictModule(over_two, ["observation", "goal"], ["action"]),
+    ]
+    choice = TensorDictModule(mlp(3, scale=3.0), KEYS, ["choice_logits"])
+    mixture = MixtureActor(choice, policies, evaluate=evaluate)
+    deployed = deploy(mixture, return_choice=True)
+    chosen = set()
+    for seed in range(4):
+        x = inputs(batch, seed)
+        td = deterministic(mixture, td_of(x, batch))
+        with torch.no_grad():
+            action, choice = deployed(x)
+            actions = [policy(x) for policy in deployed.policies]
+        assert torch.equal(choice, td["choice"])
+        exact(action, select(choice, actions), evaluate, batch)
+        torch.testing.assert_close(action, td["action"])
+        chosen.update(choice.flatten().tolist())
+    assert len(chosen) > 1
+
+
+@pytest.mark.parametrize("evaluate", ["all", "chosen"])
+def test_the_mixture_follows_updates_of_its_networks(evaluate):
+    # in-place (an optimiser step) and assigned (load_state_dict(assign=True)) parameters of
+    # the choice module and the sub-policies, through the shared concatenation
+    mixture = make_mixture(evaluate=evaluate)
+    deployed = deploy(mixture)
+    for batch in BATCHES:
+        x = inputs(batch, seed=1)
+        with torch.no_grad():
+            for p in mixture.parameters():
+                p.add_(0.05 * torch.randn_like(p))
+            torch.testing.assert_close(
+                deployed(x), deterministic(mixture, td_of(x, batch))["action"]
+            )
+        mixture.load_state_dict(make_mixture(choice_scale=-3.0).state_dict(), assign=True)
+        with torch.no_grad():
+            torch.testing.assert_close(
+                deployed(x), deterministic(mixture, td_of(x, batch))["action"]
+            )
+
+
+def test_a_sub_policy_returning_a_wrong_number_of_outputs_is_reported():
+    class Pair(nn.Module):
+        def forward(self, *inputs):
+            return inputs[0][..., :ACT], inputs[0][..., :ACT], inputs[0][..., :ACT]
+
+    actor = TensorDictModule(Pair(), KEYS, ["action", "other"])
+    with pytest.raises(RuntimeError, match=r"returned 3 outputs for its 2 out_keys"):
+        deploy(actor)(inputs(()))

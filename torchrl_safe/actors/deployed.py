@@ -26,12 +26,23 @@ both on by default, were measured to help, eager (no ``torch.compile`` / ``torch
 * ``fuse``: known feed-forward structures (``nn.Linear``, the common activations,
   ``nn.Sequential``, TorchRL's ``MLP``, :class:`~torchrl_safe.models.MultiInputMLP`,
   ``NormalParamExtractor``) run as the same torch functions called directly, without a
-  module call per layer (one ``addmv`` per linear layer for one state), and a
-  ``NormalParamExtractor``'s scale, which the deterministic action does not read, is not
-  computed. About 2.5 times faster per network than calling the modules (measured 27 against
-  64 us for pi_free, 32 against 59 us for pi_safe, on a loaded 2-core machine). Any other
-  structure is called as a module. Hooks registered on a fused layer do not run (torch has
-  no public way to list them): deploy with ``fuse=False`` to keep them.
+  module call per layer (one ``addmv`` per linear layer for one state, a ReLU or Tanh after
+  it applied in place in the same step), and a ``NormalParamExtractor``'s scale, which the
+  deterministic action does not read, is not computed. About 2.5 times faster per network
+  than calling the modules (measured 27 against 64 us for pi_free, 32 against 59 us for
+  pi_safe, on a loaded 2-core machine). Any other structure is called as a module. Hooks
+  registered on a fused layer do not run (torch has no public way to list them): deploy
+  with ``fuse=False`` to keep them. An actor whose modules form a chain (each reads only
+  the output of the one before it: network, then distribution) runs as one function. In a
+  :class:`DeployedMixture`, the fused ``MultiInputMLP`` networks over the same inputs (the
+  choice MLP, pi_free and pi_safe over the same keys) concatenate them once per call, not
+  once per network, and two sub-policies' actions are selected with one ``torch.where``:
+  ``evaluate="all"`` 1.2 to 1.3 times faster for one state than running each network on
+  its own (measured 88 against 112 and 127 against 157 us CPU time on Reacher's networks,
+  interleaved in one process on a loaded 2-core machine), the same actions to the bit.
+  (Fusing the first layers of those networks into one matrix product over their
+  concatenated weights measured no faster once the outputs are split again, and would need
+  a copy of the weights, which a shared deployed module cannot keep up to date.)
 * ``inference_mode``: the call runs under :func:`torch.inference_mode` (no autograd
   bookkeeping), 10 to 25 % faster than under ``torch.no_grad()``. The outputs are then
   inference tensors (no in-place change outside inference mode, no autograd);
@@ -166,11 +177,26 @@ def _flatten(module, what: str) -> list[tuple[TensorDictModuleBase, str]]:
 class _Op:
     """One leaf module as a function of slots: ``slots[outs] = fn(*slots[ins], **kwargs)``."""
 
-    __slots__ = ("fn", "kwargs", "ins", "outs", "out_keys", "what", "module", "method")
+    __slots__ = ("fn", "kwargs", "ins", "outs", "out_keys", "what", "module", "method", "parts")
 
     def __init__(self, fn, kwargs, ins, outs, out_keys, what, module, method=None):
         self.fn, self.kwargs, self.ins, self.outs = fn, kwargs, ins, outs
         self.out_keys, self.what, self.module, self.method = out_keys, what, module, method
+        # a fused MultiInputMLP's (event_dims, concat, body), see _multi_input_parts
+        self.parts = None
+
+    def outputs(self, out, owner) -> tuple:
+        """``out`` as one value per out_key (a mapping by key, a tuple, or one value)."""
+        if isinstance(out, Mapping):
+            out = tuple(out[key] for key in self.out_keys)
+        elif not isinstance(out, tuple):
+            out = (out,)
+        if len(out) != len(self.outs):
+            raise RuntimeError(
+                f"{type(owner).__name__}: {self.what} returned {len(out)} outputs for its "
+                f"{len(self.outs)} out_keys {self.out_keys}."
+            )
+        return out
 
 
 def _compile(
@@ -245,12 +271,46 @@ def _compile(
             live.update(op.ins)
             if fuse and op.method is None and not op.kwargs:
                 op.fn = _fused(op.module, needed) or op.fn
+                module = op.module
+                if type(module) is MultiInputMLP and type(module.concat) is ConcatInputs:
+                    parts = _multi_input_parts(module, needed)
+                    if parts is not None and len(parts[0]) == len(op.ins):
+                        op.parts = parts
     kept.reverse()
     modules = []
     for op in kept:
         if isinstance(op.module, nn.Module) and all(op.module is not m for m in modules):
             modules.append(op.module)
     return kept, modules, target
+
+
+def _straight(ops: list, target: int, n_inputs: int, first=None):
+    """The ops as one function of the input list, when they form a chain (the first reads
+    the inputs in order, every other one only an output of the one before it, the usual
+    actor: network, then distribution), else ``None``. ``first`` replaces the first op's
+    function (a MultiInputMLP's body, then called on the concatenated inputs)."""
+    if not ops or ops[0].ins != list(range(n_inputs)) or any(op.kwargs for op in ops):
+        return None
+    steps = []
+    for k, op in enumerate(ops):
+        read = ops[k + 1].ins if k + 1 < len(ops) else [target]
+        if len(read) != 1 or read[0] is None or read[0] not in op.outs:
+            return None
+        fn = first if k == 0 and first is not None else op.fn
+        steps.append((fn, op.outs.index(read[0]), len(op.outs), op))
+    (fn0, j0, n0, op0), rest = steps[0], steps[1:]
+
+    def run(args, owner):
+        out = fn0(*args)
+        if n0 != 1 or not isinstance(out, torch.Tensor):
+            out = out[j0] if type(out) is tuple and len(out) == n0 else op0.outputs(out, owner)[j0]
+        for fn, j, n, op in rest:
+            out = fn(out)
+            if n != 1 or not isinstance(out, torch.Tensor):
+                out = out[j] if type(out) is tuple and len(out) == n else op.outputs(out, owner)[j]
+        return out
+
+    return run
 
 
 # --- fusion: known feed-forward structures as plain function chains -------------------------
@@ -274,14 +334,25 @@ _ACTIVATIONS = {
 _INPLACE = {nn.ReLU: torch.relu_, nn.Tanh: torch.tanh_}
 
 
-def _linear(module: nn.Linear):
-    def linear(x):
-        weight, bias = module.weight, module.bias  # read at every call: the live parameters
-        if x.ndim == 1 and bias is not None:
-            return torch.addmv(bias, weight, x)  # one state: one kernel instead of two
-        return F.linear(x, weight, bias)
+def _linear(module: nn.Linear, activation=None):
+    # ``activation``: an in-place activation applied to the fresh output, in the same call
+    if activation is None:
 
-    return linear
+        def linear(x):
+            weight, bias = module.weight, module.bias  # read at every call: the live parameters
+            if x.ndim == 1 and bias is not None:
+                return torch.addmv(bias, weight, x)  # one state: one kernel instead of two
+            return F.linear(x, weight, bias)
+
+        return linear
+
+    def linear_activation(x):
+        weight, bias = module.weight, module.bias
+        if x.ndim == 1 and bias is not None:
+            return activation(torch.addmv(bias, weight, x))
+        return activation(F.linear(x, weight, bias))
+
+    return linear_activation
 
 
 def _chain(children: list, needed) -> object:
@@ -291,7 +362,8 @@ def _chain(children: list, needed) -> object:
             continue
         kind = type(child)
         if steps and kind in _INPLACE and type(children[i - 1]) is nn.Linear:
-            steps.append(_INPLACE[kind])
+            # the linear layer and its activation as one step
+            steps[-1] = _linear(children[i - 1], _INPLACE[kind])
             continue
         last = i == len(children) - 1
         steps.append(_fused(child, needed if last else None) or child)
@@ -338,25 +410,70 @@ def _fused(module, needed=None):
     return None
 
 
+def _mlp(module):
+    # TorchRL's MLP on one (concatenated) input: its layers' chain
+    if type(module) is MLP and isinstance(module.out_features, int):
+        return _chain(list(module), None)
+    return _fused(module) or module
+
+
+def _concat(event_dims: list):
+    # ConcatInputs' computation: each input flattened over its event dims, concatenated
+    if len(event_dims) == 1:
+        return (lambda x: x.flatten(-event_dims[0])) if event_dims[0] > 1 else (lambda x: x)
+    if all(n == 1 for n in event_dims):
+        return lambda *inputs: torch.cat(inputs, dim=-1)
+
+    def concat(*inputs):
+        flat = [x.flatten(-n) if n > 1 else x for x, n in zip(inputs, event_dims, strict=True)]
+        return torch.cat(flat, dim=-1)
+
+    return concat
+
+
+def _multi_input_parts(module: MultiInputMLP, needed):
+    """``(event_dims, concat, body)`` with ``module(*x) == body(concat(*x))`` for a
+    :class:`MultiInputMLP` without derived ``features`` (else ``None``), so that networks
+    reading the same inputs can share ``concat``'s result (:class:`DeployedMixture`)."""
+    if module.features is not None:
+        return None
+    event_dims = list(module.concat.event_dims)
+    mlp, head = _mlp(module.mlp), module.head
+    if type(head) is nn.Identity:
+        return event_dims, _concat(event_dims), mlp
+    head = _fused(head, needed) or head
+    return event_dims, _concat(event_dims), lambda x: head(mlp(x))
+
+
 def _multi_input_mlp(module: MultiInputMLP, needed):
     event_dims = list(module.concat.event_dims)
+    n_inputs = len(event_dims)
+    parts = _multi_input_parts(module, needed)
+    if parts is not None:
+        _, concat, body = parts
+
+        def multi_input_mlp(*inputs):
+            if len(inputs) != n_inputs:
+                raise ValueError(f"ConcatInputs expects {n_inputs} inputs, got {len(inputs)}.")
+            return body(concat(*inputs))
+
+        return multi_input_mlp
     features, names = module.features, module.input_names
-    mlp = _fused(module.mlp) or module.mlp
+    mlp = _mlp(module.mlp)
     head = module.head
     head = None if type(head) is nn.Identity else _fused(head, needed) or head
 
-    def multi_input_mlp(*inputs):
-        if len(inputs) != len(event_dims):
-            raise ValueError(f"ConcatInputs expects {len(event_dims)} inputs, got {len(inputs)}.")
+    def multi_input_features_mlp(*inputs):
+        if len(inputs) != n_inputs:
+            raise ValueError(f"ConcatInputs expects {n_inputs} inputs, got {len(inputs)}.")
         flat = [x.flatten(-n) if n > 1 else x for x, n in zip(inputs, event_dims, strict=True)]
         x = flat[0] if len(flat) == 1 else torch.cat(flat, dim=-1)
-        if features is not None:
-            derived = features(dict(zip(names, inputs, strict=True)))
-            x = torch.cat([x, derived.to(x.dtype)], dim=-1)
+        derived = features(dict(zip(names, inputs, strict=True)))
+        x = torch.cat([x, derived.to(x.dtype)], dim=-1)
         x = mlp(x)
         return x if head is None else head(x)
 
-    return multi_input_mlp
+    return multi_input_features_mlp
 
 
 def _inputs(owner: nn.Module, inputs: tuple) -> list:
@@ -493,9 +610,20 @@ class DeployedPolicy(nn.Module):
         self._n_inputs = len(self.in_keys)
         self._n_slots = max([target, *(o for op in ops for o in op.outs if o is not None)]) + 1
         self.inference_mode = True
+        # a chain of ops (the usual actor) runs as one function, without the slots
+        self._run = _straight(ops, target, self._n_inputs)
+        # for a first op that is a fused MultiInputMLP: its concatenation of the inputs and
+        # the rest as a function of it (a mixture concatenates once for all its networks)
+        parts = ops[0].parts if ops else None
+        body = None if parts is None else _straight(ops, target, self._n_inputs, parts[2])
+        self._concat = None if body is None else (tuple(parts[0]), parts[1])
+        self._body = body
 
     def _act(self, inputs: list) -> torch.Tensor:
         # no input checks: the deployed mixture calls it with checked inputs
+        run = self._run
+        if run is not None:
+            return run(inputs, self)
         slots = inputs + [None] * (self._n_slots - self._n_inputs)
         for op in self._ops:
             out = op.fn(*[slots[i] for i in op.ins], **op.kwargs)
@@ -503,16 +631,7 @@ class DeployedPolicy(nn.Module):
             if isinstance(out, torch.Tensor) and len(outs) == 1:
                 slots[outs[0]] = out
                 continue
-            if isinstance(out, Mapping):
-                out = tuple(out[key] for key in op.out_keys)
-            elif not isinstance(out, tuple):
-                out = (out,)
-            if len(out) != len(outs):
-                raise RuntimeError(
-                    f"{type(self).__name__}: {op.what} returned {len(out)} outputs for its "
-                    f"{len(outs)} out_keys {op.out_keys}."
-                )
-            for slot, value in zip(outs, out, strict=True):
+            for slot, value in zip(outs, op.outputs(out, self), strict=True):
                 if slot is not None:
                     slots[slot] = value
         return slots[self._target]
@@ -544,8 +663,9 @@ class DeployedMixture(nn.Module):
     is the chosen sub-policy's deterministic action (:class:`DeployedPolicy`). The mixture's
     ``mode`` does not matter (``"sample"`` is the argmax under a deterministic exploration
     type too); ``evaluate`` is honoured: ``"all"`` runs every sub-policy and selects with
-    ``gather`` (no data-dependent control flow, no host synchronisation), ``"chosen"`` runs
-    only the chosen one (for one state, the fastest; a batch is indexed per sub-policy).
+    ``torch.where`` (two sub-policies) or ``gather`` (no data-dependent control flow, no host
+    synchronisation), ``"chosen"`` runs only the chosen one (for one state, the fastest; a
+    batch is indexed per sub-policy).
 
     **Hold state.** With ``hold_steps > 0`` the steps left of a hold, MixtureActor's
     ``hold_key`` entry, are an explicit input and output: pass the ``hold`` returned by the
@@ -658,10 +778,33 @@ class DeployedMixture(nn.Module):
             None if p.in_keys == in_keys else [in_keys.index(k) for k in p.in_keys]
             for p in (choice, *policies)
         ]
+        # networks that concatenate the same inputs the same way (fused MultiInputMLPs over
+        # the same keys, e.g. pi_free, pi_safe and the choice MLP over Reacher's observation
+        # and goal) share one concatenation per call: ``_shared`` lists the distinct ones,
+        # ``_runs[i](inputs, concatenated)`` runs sub-module i (0: choice, then the policies)
+        self._shared, self._runs = [], []
+        groups = {}
+        for which, policy in enumerate((choice, *policies)):
+            index = self._index[which]
+            group = None
+            if policy._concat is not None:
+                key = (None if index is None else tuple(index), policy._concat[0])
+                if key not in groups:
+                    groups[key] = len(self._shared)
+                    self._shared.append((index, policy._concat[1]))
+                group = groups[key]
+            self._runs.append(_runner(policy, index, group))
 
     def _take(self, inputs: list, which: int) -> list:
         index = self._index[which]
         return list(inputs) if index is None else [inputs[i] for i in index]
+
+    def _concatenate(self, inputs: list) -> list:
+        # the shared concatenations of the inputs, one per group of networks
+        return [
+            concat(*(inputs if index is None else [inputs[i] for i in index]))
+            for index, concat in self._shared
+        ]
 
     def initial_hold(self, *batch_size: int, device=None) -> torch.Tensor:
         """Zeros, int64 ``[*batch_size]``: the hold state at an episode's start."""
@@ -678,8 +821,10 @@ class DeployedMixture(nn.Module):
                 return self._choose(inputs, hold)
         return self._choose(inputs, hold)
 
-    def _choose(self, inputs: list, hold: torch.Tensor | None):
-        logits = self.choice._act(self._take(inputs, 0))
+    def _choose(self, inputs: list, hold: torch.Tensor | None, shared: list | None = None):
+        if shared is None:
+            shared = self._concatenate(inputs)
+        logits = self._runs[0](inputs, shared)
         if logits.shape[-1:] != (self.num_policies,):
             raise ValueError(
                 f"{type(self).__name__}: the choice module must write logits of shape "
@@ -720,21 +865,32 @@ class DeployedMixture(nn.Module):
         held = choice.masked_fill(hold > 0, prefer)
         return held, (hold - 1).clamp_min_(0).masked_fill_(chosen, self.hold_steps)
 
-    def _action_all(self, inputs: list, choice: torch.Tensor) -> torch.Tensor:
-        actions = torch.stack(
-            [p._act(self._take(inputs, i + 1)) for i, p in enumerate(self.policies)]
-        )
+    def _action_all(self, inputs: list, choice: torch.Tensor, shared: list) -> torch.Tensor:
+        actions = [run(inputs, shared) for run in self._runs[1:]]
+        if len(actions) == 2:
+            # two sub-policies (pi_free, pi_safe): the choice, 0 or 1, selects with where
+            first, second = actions
+            batch = choice.ndim
+            if (
+                first.shape == second.shape
+                and first.dtype == second.dtype
+                and first.shape[:batch] == choice.shape
+            ):
+                select = choice.bool()
+                if batch:  # one state: a 0-dim choice broadcasts as it is
+                    select = select.reshape(*choice.shape, *(1,) * (first.ndim - batch))
+                return torch.where(select, second, first)
+        actions = torch.stack(actions)
         trailing = actions.shape[1 + choice.ndim :]
         index = choice.reshape(1, *choice.shape, *([1] * len(trailing)))
         return actions.gather(0, index.expand(1, *choice.shape, *trailing)).squeeze(0)
 
-    def _action_chosen(self, inputs: list, choice: torch.Tensor) -> torch.Tensor:
+    def _action_chosen(self, inputs: list, choice: torch.Tensor, shared: list) -> torch.Tensor:
         if choice.numel() == 1:
             # one state: only the chosen sub-policy runs, on the inputs as they are
-            i = int(choice)
-            return self.policies[i]._act(self._take(inputs, i + 1))
+            return self._runs[int(choice) + 1](inputs, shared)
         if choice.numel() == 0:
-            return self._action_all(inputs, choice)
+            return self._action_all(inputs, choice, shared)
         batch = choice.shape
         flat = [x.reshape(-1, *x.shape[choice.ndim :]) for x in inputs]
         flat_choice = choice.reshape(-1)
@@ -758,11 +914,12 @@ class DeployedMixture(nn.Module):
         return self._forward(inputs, hold)
 
     def _forward(self, inputs: list, hold: torch.Tensor | None):
-        choice, hold = self._choose(inputs, hold)
+        shared = self._concatenate(inputs)
+        choice, hold = self._choose(inputs, hold, shared)
         if self.evaluate == "chosen":
-            action = self._action_chosen(inputs, choice)
+            action = self._action_chosen(inputs, choice, shared)
         else:
-            action = self._action_all(inputs, choice)
+            action = self._action_all(inputs, choice, shared)
         if self.return_choice:
             return (action, choice, hold) if self.hold_steps else (action, choice)
         return (action, hold) if self.hold_steps else action
@@ -778,6 +935,18 @@ class DeployedMixture(nn.Module):
             f"in_keys={self.in_keys}, num_policies={self.num_policies}, "
             f"evaluate={self.evaluate!r}{prefer}{hold}"
         )
+
+
+def _runner(policy: DeployedPolicy, index: list | None, group: int | None):
+    # sub-module ``policy`` of a mixture as ``run(inputs, shared)``: on the shared
+    # concatenation ``shared[group]``, or on its inputs (the mixture's at ``index``)
+    if group is not None:
+        body = policy._body
+        return lambda inputs, shared: body((shared[group],), policy)
+    act = policy._act
+    if index is None:
+        return lambda inputs, shared: act(list(inputs))
+    return lambda inputs, shared: act([inputs[i] for i in index])
 
 
 def _sub_policy(module, out_key: NestedKey, what: str, fuse: bool) -> DeployedPolicy:
