@@ -219,15 +219,32 @@ def tanh_normal_actor(
 
 
 class ScaledTanh(nn.Module):
-    """Maps the real line onto the action box ``[low, high]``."""
+    """Maps the real line onto the action box ``[low, high]``: ``c + h * tanh(x)``, with the
+    box's centre ``c = (low + high) / 2`` and half-width ``h = (high - low) / 2``.
+
+    ``low`` and ``high`` are the module's (saved) buffers; ``c`` and ``h`` are derived from
+    them at construction and after every ``load_state_dict``, so that a call is two kernels
+    (``tanh``, one ``addcmul``) instead of five: on one state, the head was about a fifth of
+    a deployed mixture's call.
+    """
 
     def __init__(self, low: torch.Tensor, high: torch.Tensor):
         super().__init__()
         self.register_buffer("low", low.clone())
         self.register_buffer("high", high.clone())
+        self.register_buffer("centre", (self.low + self.high) / 2, persistent=False)
+        self.register_buffer("half_width", (self.high - self.low) / 2, persistent=False)
+        self.register_load_state_dict_post_hook(ScaledTanh._derive)
+
+    @staticmethod
+    def _derive(module, incompatible_keys) -> None:
+        # the loaded box replaces the one the derived buffers were made from
+        with torch.no_grad():
+            module.centre = (module.low + module.high) / 2
+            module.half_width = (module.high - module.low) / 2
 
     def forward(self, x):
-        return self.low + (self.high - self.low) * (torch.tanh(x) + 1) / 2
+        return torch.addcmul(self.centre, self.half_width, torch.tanh(x))
 
 
 def make_sac_agent(
