@@ -1,7 +1,9 @@
 """Cost of the safety transforms: per real step on Reacher, per call on imagined states.
 
 Part 1 times ``env.rollout`` (random actions, auto-reset at the time limit) of the bare
-``make_env("reacher")`` and of the same env with each transform alone and with all three,
+``make_env("reacher")`` and of the same env with each transform alone and with all three
+(with their default entries; "lean": without the field's ``task_reward`` and
+``safety_reward``, "leaner": also without ``episode_violations``, the keyword-only opt-outs),
 all built once and measured in one run, interleaved over repetitions; the table gives the
 median steps/s, the ratio to the bare env and the overhead per step, by wall clock and by
 process CPU time (the steadier of the two where other jobs share the cores).
@@ -44,6 +46,22 @@ def make_transforms(which: str, constraint):
         "field + counter": [field, counter],
         # a TorchRL transform for scale: one more step counter, one new entry (+ its state)
         "TorchRL StepCounter": [StepCounter(step_count_key="step_count_ref")],
+        # the keyword-only opt-outs: the same three without the field's two logging entries
+        # (task_reward, safety_reward), then also without the episode count
+        "all three, lean": [
+            distance,
+            PotentialFieldReward(
+                coef=0.01, mode="add", weight=1.0, task_reward_key=None, safety_reward_key=None
+            ),
+            counter,
+        ],
+        "all three, leaner": [
+            distance,
+            PotentialFieldReward(
+                coef=0.01, mode="add", weight=1.0, task_reward_key=None, safety_reward_key=None
+            ),
+            ViolationCounter(episode_violations_key=None),
+        ],
     }[which]
 
 
@@ -55,6 +73,8 @@ CONFIGS = [
     "all three",
     "field + counter",
     "TorchRL StepCounter",
+    "all three, lean",
+    "all three, leaner",
 ]
 
 

@@ -181,3 +181,67 @@ def test_gradients_flow_through_distance():
 def test_constraint_is_abstract():
     with pytest.raises(TypeError):
         Constraint()
+
+
+# -- one state on Python floats: bit for bit the tensor path -----------------------------------
+def _tensor_path_twin(box: BoxObstacle) -> BoxObstacle:
+    twin = BoxObstacle(box.center, box.half_extents, position_indices=box.position_indices)
+    twin._one_state_constants = None  # always the tensor operations
+    return twin
+
+
+def _bits(x: torch.Tensor) -> list[int]:
+    return x.reshape(-1).view(torch.int32).tolist()
+
+
+def test_box_one_state_is_bit_identical_to_the_tensor_path():
+    from torchrl_safe.envs import make_constraint
+
+    box = make_constraint("reacher")
+    reference = _tensor_path_twin(box)
+    gen = torch.Generator().manual_seed(0)
+    n = 20000
+    obs = torch.rand(n, 8, generator=gen) * 0.5 - 0.25
+    # states on and near the bar's faces and corners, where the roundings matter
+    obs[: n // 4, 6] = 0.045 + (torch.rand(n // 4, generator=gen) - 0.5) * 1e-3
+    obs[n // 4 : n // 2, 7] = 0.01 + (torch.rand(n // 4, generator=gen) - 0.5) * 1e-4
+    obs[n // 2 : n // 2 + 100, 6] = 0.045
+    obs[n // 2 + 100 : n // 2 + 200, 7] = 0.25
+    obs[n // 2 + 200 : n // 2 + 300, 6:8] = torch.tensor([0.06, 0.13])  # the centre
+    fast_used = 0
+    for state in obs:
+        td = TensorDict({"observation": state.clone()}, [])
+        got, want = box.distance(td), reference.distance(td)
+        assert got.dtype == want.dtype and got.shape == want.shape == ()
+        assert _bits(got) == _bits(want), state
+        fast_used += box._finite_one_state(td) is not None
+    assert fast_used == n  # every one of them took the Python path
+
+
+@pytest.mark.parametrize(
+    "position",
+    [
+        [float("nan"), 0.0],
+        [float("inf"), 0.0],
+        [0.0, -float("inf")],
+        [3e38, 0.0],
+        [-3.4e38, 3.4e38],
+        [1e-41, 0.1],
+    ],
+)
+@pytest.mark.parametrize("center", [[0.0, 0.0], [1e38, 0.0]])
+def test_box_one_state_leaves_special_values_to_torch(position, center):
+    box = BoxObstacle(center=center, half_extents=[0.1, 1.0])
+    td = TensorDict({"observation": torch.tensor(position)}, [])
+    got, want = box.distance(td), _tensor_path_twin(box).distance(td)
+    assert torch.equal(got.isnan(), want.isnan()) and (got.isnan().all() or torch.equal(got, want))
+
+
+def test_box_one_state_keeps_other_dtypes_and_gradients_on_the_tensor_path():
+    box = BoxObstacle(center=[0.0, 0.0], half_extents=[0.1, 1.0])
+    td = TensorDict({"observation": torch.tensor([0.4, 0.0], dtype=torch.float64)}, [])
+    assert box.distance(td).dtype == torch.float64 and box._finite_one_state(td) is None
+    position = torch.tensor([0.4, 0.2], requires_grad=True)
+    distance = box.distance(TensorDict({"observation": position}, []))
+    distance.backward()
+    assert distance.requires_grad and position.grad is not None

@@ -108,6 +108,13 @@ class Constraint(abc.ABC):
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         return self.distance(td)
 
+    def _finite_one_state(self, td: TensorDictBase) -> torch.Tensor | None:
+        """``distance(td)`` where a shape computes one state's distance on Python numbers,
+        else ``None``: a fresh float32 0-d tensor, bit for bit the tensor path's result, and
+        finite (so :class:`~torchrl_safe.transforms.ConstraintDistance` needs no NaN check).
+        Shapes without such a path keep this default."""
+        return None
+
     def violated(self, td: TensorDictBase) -> torch.Tensor:
         """Boolean mask, ``True`` where ``distance(td) <= 0``."""
         return self.distance(td) <= 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -9,6 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
 from torchrl_safe._utils import check_finite, check_positive, read_key
+from torchrl_safe.constraints import _float32
 from torchrl_safe.constraints.base import (
     ConstantCache,
     Constraint,
@@ -161,13 +163,83 @@ class BoxObstacle(Constraint):
         self.position_key = position_key
         self.in_keys = [position_key]
         self._constants = ConstantCache(center=self.center, half=self.half_extents)
+        # one 2-D state (a single env's step) is computed on Python floats: see _one_state
+        self._one_state_constants = None
+        if len(self.center) == 2 and min(self.half_extents) >= 1e-6:
+            # (half extents of at least a micrometre keep every intermediate of the Python
+            # path in float32's normal range, where no flush-to-zero mode can differ)
+            try:
+                cx, cy = (_float32.f32(v) for v in self.center)
+                hx, hy = (_float32.f32(v) for v in self.half_extents)
+            except _float32.Unsupported:
+                pass  # a geometry beyond float32's range: torch handles it
+            else:
+                self._one_state_constants = (*self.position_indices, cx, cy, hx, hy)
 
     def distance(self, td: TensorDictBase) -> torch.Tensor:
-        p = self._select(read_key(td, self.position_key, self))
+        value = read_key(td, self.position_key, self)
+        if value.ndim == 1:
+            out = self._one_state(value)
+            if out is not None:
+                return out
+        p = self._select(value)
         constants = self._constants.get(p)
         q = (p - constants["center"]).abs().sub_(constants["half"])
         inside = q.amax(-1).clamp_max(0)
         return torch.linalg.vector_norm(q.clamp_min(0), dim=-1) + inside
+
+    def _finite_one_state(self, td: TensorDictBase) -> torch.Tensor | None:
+        value = read_key(td, self.position_key, self)
+        return self._one_state(value) if value.ndim == 1 else None
+
+    def _one_state(self, value: torch.Tensor) -> torch.Tensor | None:
+        """The distance of one 2-D float32 state on the CPU, or ``None`` where torch must
+        compute it (other dtypes, devices, gradients, non-finite or extreme values).
+
+        The dozen tensor operations above cost tens of microseconds of dispatch on one state,
+        every real step (the env's own safety info and ``ConstraintDistance`` both score it),
+        so the same float32 operations run on Python floats instead, bit for bit as torch
+        rounds them (:mod:`~torchrl_safe.constraints._float32`), and one tensor is made of the
+        result. With :math:`q = |p - c| - h`, :math:`\\max(q, 0)` and
+        :math:`\\min(\\max_i q_i, 0)` are never both non-zero, so the distance is the norm
+        where some :math:`q_i > 0` and :math:`\\max_i q_i` otherwise. With half extents of at
+        least 1e-6 every :math:`q_i` is 0 or at least about 1e-13, so no intermediate is
+        subnormal (where flush-to-zero modes would differ); a :math:`q_i` that overflows to
+        infinity is positive and reaches the norm, whose checked roundings send the state
+        back to torch.
+        """
+        constants = self._one_state_constants
+        if (
+            constants is None
+            or value.dtype is not torch.float32
+            or not value.is_cpu
+            or value.requires_grad
+            or torch.compiler.is_compiling()
+        ):
+            return None
+        norm2 = _float32.norm2_mode()
+        i, j, cx, cy, hx, hy = constants
+        if norm2 is None or value.shape[0] <= max(i, j):
+            return None  # no exact emulation here, or the selector's error to raise
+        try:
+            row = value.tolist()
+        except RuntimeError:  # a tensor without data (a fake or functorch tensor)
+            return None
+        px, py = row[i], row[j]
+        if not (math.isfinite(px) and math.isfinite(py)):
+            return None  # NaN and inf follow torch's own rules
+        pack, unpack = _float32._pack, _float32._unpack
+        try:
+            # q = |p - c| - h, each operation rounded to float32 as torch rounds it
+            qx = unpack(pack(abs(unpack(pack(px - cx))[0]) - hx))[0]
+            qy = unpack(pack(abs(unpack(pack(py - cy))[0]) - hy))[0]
+            if qx > 0.0 or qy > 0.0:
+                distance = norm2(qx if qx > 0.0 else 0.0, qy if qy > 0.0 else 0.0)
+            else:
+                distance = qx if qx > qy else qy
+        except _float32.Unsupported:
+            return None
+        return _float32.tensor(distance, torch.float32)
 
     def __repr__(self) -> str:
         return (

@@ -145,6 +145,11 @@ class ConstraintDistance(Transform):
     def _distance(self, td: TensorDictBase) -> torch.Tensor:
         try:
             if self._is_constraint:
+                # one state that the shape computes on Python numbers (a single env's step):
+                # float32 and finite by contract, so neither check below is needed
+                distance = self.constraint._finite_one_state(td)
+                if distance is not None:
+                    return distance
                 # the common case, on every real and imagined step: one call, no checks (a
                 # Constraint returns [*B] by contract, also on a tensordict whose batch is
                 # shorter than its data, which the shape check below would refuse)

@@ -17,6 +17,7 @@ from torchrl_safe._utils import (
     check_positive,
     missing_key,
 )
+from torchrl_safe.constraints import _float32
 from torchrl_safe.transforms._utils import (
     ScalarTensors,
     check_not_nan,
@@ -94,14 +95,22 @@ class PotentialFieldReward(Transform):
             :class:`~torchrl_safe.transforms.ConstraintDistance` or the env.
             Default ``"constraint_distance"``.
         reward_key (NestedKey): the env reward. Default ``"reward"``.
-        task_reward_key (NestedKey): where the env's reward is kept. Default ``"task_reward"``.
-        safety_reward_key (NestedKey): where the field is written. Default ``"safety_reward"``.
+        task_reward_key (NestedKey or None): where the env's reward is kept. Default
+            ``"task_reward"``; ``None`` writes no such entry (see "Leaner steps" below).
+        safety_reward_key (NestedKey or None): where the field is written. Default
+            ``"safety_reward"``; ``None`` writes no such entry.
         reward_spec (bool): register ``task_reward`` and ``safety_reward`` in the reward spec
             (``True``) or in the observation spec (``False``, default); see above.
         allow_nan (bool): give a NaN field for a NaN distance instead of raising. Meant for
             a learned model's imagined states (with ``ConstraintDistance(allow_nan=True)``):
             the planners never choose a candidate whose return is not finite. Default
             ``False``.
+
+    Leaner steps: the two logging entries cost a single env about as much per step as the
+    field itself (TorchRL carries every observation through ``step_mdp`` and the rollout's
+    stack). ``task_reward_key=None`` and ``safety_reward_key=None`` leave them out, entries
+    and specs alike; ``reward`` is the same either way. Without ``task_reward``, ``forward``
+    reads the task reward from ``reward`` (so do not relabel data twice).
 
     Outside an env (``forward``: a replay buffer, a module, a batch of imagined states), the
     transform works on the ``"next"`` sub-tensordict if there is one (a transition's reward
@@ -151,8 +160,8 @@ class PotentialFieldReward(Transform):
         weight: float = 1.0,
         in_key: NestedKey = "constraint_distance",
         reward_key: NestedKey = "reward",
-        task_reward_key: NestedKey = "task_reward",
-        safety_reward_key: NestedKey = "safety_reward",
+        task_reward_key: NestedKey | None = "task_reward",
+        safety_reward_key: NestedKey | None = "safety_reward",
         reward_spec: bool = False,
         allow_nan: bool = False,
     ):
@@ -181,15 +190,26 @@ class PotentialFieldReward(Transform):
             "task_reward_key": task_reward_key,
             "safety_reward_key": safety_reward_key,
         }
-        keys = {arg: check_nested_key(arg, key, owner=name) for arg, key in keys.items()}
+        optional = ("task_reward_key", "safety_reward_key")  # None: the entry is not written
+        keys = {
+            arg: None if key is None and arg in optional else check_nested_key(arg, key, owner=name)
+            for arg, key in keys.items()
+        }
         super().__init__(
             in_keys=[keys["in_key"], keys["reward_key"]],
-            out_keys=[keys["reward_key"], keys["task_reward_key"], keys["safety_reward_key"]],
+            out_keys=[keys["reward_key"]]
+            + [keys[arg] for arg in optional if keys[arg] is not None],
         )
         self._scalars = ScalarTensors()
         # plain attributes: read on every step, faster than the key properties
         self._in_key, self._reward_key = self.in_keys
-        _, self._task_key, self._safety_key = self.out_keys
+        self._task_key, self._safety_key = keys["task_reward_key"], keys["safety_reward_key"]
+        #: the logging entries written: (key, is the field) for each key that is not None
+        self._logged = [
+            (key, is_field)
+            for key, is_field in ((self._task_key, False), (self._safety_key, True))
+            if key is not None
+        ]
         self._in_key_repr = repr(self._in_key)  # the NaN message's subject, made once
 
     @property
@@ -207,6 +227,61 @@ class PotentialFieldReward(Transform):
         return field.mul_(self._scalars.get(-self.coef, field))
 
     # -- computation -----------------------------------------------------------------------
+    def _one_state(self, distance: torch.Tensor, task: torch.Tensor) -> tuple | None:
+        """``(safety, reward)`` of one env's step, or ``None`` where torch must compute them.
+
+        On one state the five tensor operations of :meth:`_write` cost far more dispatch than
+        arithmetic, so the same float32 operations run on Python floats, bit for bit as torch
+        rounds them (``clamp_min``, ``pow(-2)`` as ``1 / (x * x)``, the product with
+        :math:`-c` and the sum with the task reward; see
+        :mod:`~torchrl_safe.constraints._float32`), and the two results are made as tensors
+        shaped like the task reward. Only the common case takes this path: float32 CPU
+        tensors without gradients, ``power=2``, finite values of a normal float32 size.
+        """
+        if (
+            distance.dtype is not torch.float32
+            or task.dtype is not torch.float32
+            or not (distance.is_cpu and task.is_cpu)
+            or distance.requires_grad
+            or task.requires_grad
+            or self.power != 2
+            or distance.ndim > 1
+            or task.numel() != 1
+            or distance.numel() != 1
+            or torch.compiler.is_compiling()
+        ):
+            return None
+        try:
+            x, t = distance.item(), task.item()
+        except RuntimeError:  # a tensor without data (a fake or functorch tensor)
+            return None
+        if not (math.isfinite(x) and math.isfinite(t) and x < 1e15):
+            return None  # non-finite values and huge distances follow torch's own rules
+        f32 = _float32.f32
+        try:
+            eps = f32(self.eps)
+            if eps < 1e-15:
+                return None  # its square would leave float32's normal range
+            # clamp_min(eps), then pow(-2) as torch computes it, 1 / (x * x), then * -c
+            x = x if x > eps else eps
+            safety = f32(f32(1.0 / f32(x * x)) * f32(-self.coef))
+            if self.mode == "replace":
+                reward = safety
+            elif self.weight == 1.0:
+                reward = f32(t + safety)
+            else:
+                add_alpha = _float32.add_alpha_mode()
+                if add_alpha is None:
+                    return None
+                reward = add_alpha(t, f32(self.weight), safety)
+        except _float32.Unsupported:
+            return None
+        shape = task.shape
+        safety = _float32.tensor(safety, torch.float32, shape)
+        if self.mode == "replace":
+            return safety, safety
+        return safety, _float32.tensor(reward, torch.float32, shape)
+
     def _write(self, td: TensorDictBase, task_key: NestedKey) -> TensorDictBase:
         # this runs on every real and imagined step: two reads, five tensor ops, three writes
         distance = td.get(self._in_key, None)
@@ -215,6 +290,14 @@ class PotentialFieldReward(Transform):
         task = td.get(task_key, None)
         if task is None:
             raise missing_key(self, task_key, td)
+        if not td.batch_size:
+            # one env's step: on Python floats, bit for bit (see _one_state)
+            out = self._one_state(distance, task)
+            if out is not None:
+                for key, is_field in self._logged:
+                    td.set(key, out[0] if is_field else task)
+                td.set(self._reward_key, out[1])
+                return td
         distance = per_element(distance, td.batch_size, self._in_key, self)
         # computed in the reward's dtype (the no-op cast is skipped)
         if distance.dtype != task.dtype:
@@ -236,8 +319,8 @@ class PotentialFieldReward(Transform):
         else:
             # one fused kernel for task + w * field
             reward = torch.add(task, safety, alpha=self.weight)
-        td.set(self._task_key, task)
-        td.set(self._safety_key, safety)
+        for key, is_field in self._logged:
+            td.set(key, safety if is_field else task)
         td.set(self._reward_key, reward)
         return td
 
@@ -252,14 +335,14 @@ class PotentialFieldReward(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        if self.reward_spec:
+        if self.reward_spec or not self._logged:
             # reward entries belong to steps only: a reset writes none
             return tensordict_reset
         # observations need a value at reset: zeros, as no step was taken (TorchRL merges them
         # into the reset elements only, keeping the others' last values)
         zeros = self._zeros(tensordict_reset)
-        tensordict_reset.set(self._task_key, zeros)
-        tensordict_reset.set(self._safety_key, zeros.clone())
+        for i, (key, _) in enumerate(self._logged):
+            tensordict_reset.set(key, zeros if i == 0 else zeros.clone())
         return tensordict_reset
 
     def _reset_on_native_autoreset(
@@ -271,7 +354,7 @@ class PotentialFieldReward(Transform):
         # mask: zero the reset elements, keep the others' values
         batch_size = tensordict_reset.batch_size
         mask = reset_mask(tensordict, parent_reset_keys(self), batch_size)
-        for key in (self._task_key, self._safety_key):
+        for key, _ in self._logged:
             value = tensordict_reset.get(key, None)
             if value is None or mask is None:
                 tensordict_reset.set(key, self._zeros(tensordict_reset))
@@ -301,7 +384,9 @@ class PotentialFieldReward(Transform):
         target = tensordict.get("next", None)
         if not isinstance(target, TensorDictBase):
             target = tensordict
-        task_key = self._task_key if self._task_key in target.keys(True) else self._reward_key
+        task_key = self._task_key
+        if task_key is None or task_key not in target.keys(True):
+            task_key = self._reward_key
         self._write(target, task_key)
         return tensordict
 
@@ -318,8 +403,8 @@ class PotentialFieldReward(Transform):
         task_spec = self._env_reward_spec(reward_spec)
         like = {"shape": task_spec.shape, "dtype": task_spec.dtype, "device": task_spec.device}
         if self.reward_spec:
-            reward_spec[self._task_key] = task_spec.clone()
-            reward_spec[self._safety_key] = Unbounded(**like)
+            for key, is_field in self._logged:
+                reward_spec[key] = Unbounded(**like) if is_field else task_spec.clone()
         # the field takes the reward outside any bounds the task reward may have had
         reward_spec[self._reward_key] = Unbounded(**like)
         return reward_spec
@@ -335,8 +420,8 @@ class PotentialFieldReward(Transform):
             observation_spec = output_spec["full_observation_spec"]
             # Unbounded, not a copy of the task reward's spec: the zeros a reset writes may lie
             # outside the bounds a task reward has
-            observation_spec[self._task_key] = Unbounded(**like)
-            observation_spec[self._safety_key] = Unbounded(**like)
+            for key, _ in self._logged:
+                observation_spec[key] = Unbounded(**like)
         return super().transform_output_spec(output_spec)
 
     def __repr__(self) -> str:

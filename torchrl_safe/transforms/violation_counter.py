@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import torch
@@ -17,6 +18,7 @@ from torchrl_safe._utils import (
     missing_key,
     read_key,
 )
+from torchrl_safe.constraints import _float32
 from torchrl_safe.transforms._utils import (
     ScalarTensors,
     check_not_nan,
@@ -80,7 +82,11 @@ class ViolationCounter(Transform):
         terminate_on_violation (bool): end the episode on a violation. Default ``False``.
         violation_key, episode_violations_key, total_violations_key (NestedKey): where the
             three entries are written. Defaults ``"violation"``, ``"episode_violations"``,
-            ``"total_violations"``.
+            ``"total_violations"``. ``episode_violations_key=None`` and
+            ``total_violations_key=None`` leave that count out (entry and spec): each entry
+            costs a single env a few percent of a step, as TorchRL carries it through
+            ``step_mdp`` and the rollout's stack. Without the episode count nothing is kept
+            per episode; the total is counted in the buffer either way.
 
     Outside an env (``forward``: a replay buffer, a module, imagined states) only
     ``violation`` is written, in ``"next"`` if present and at the root otherwise: samples are
@@ -128,8 +134,8 @@ class ViolationCounter(Transform):
         threshold: float = 0.0,
         terminate_on_violation: bool = False,
         violation_key: NestedKey = "violation",
-        episode_violations_key: NestedKey = "episode_violations",
-        total_violations_key: NestedKey = "total_violations",
+        episode_violations_key: NestedKey | None = "episode_violations",
+        total_violations_key: NestedKey | None = "total_violations",
     ):
         name = type(self).__name__
         self.threshold = check_finite("threshold", threshold, owner=name)
@@ -138,17 +144,22 @@ class ViolationCounter(Transform):
         )
         #: read violations as ``cost > threshold`` (set by :meth:`from_cost`)
         self.use_cost = False
-        out_keys = [
+
+        def optional(arg, key):  # None: the entry is not written
+            return None if key is None else check_nested_key(arg, key, owner=name)
+
+        keys = [
             check_nested_key("violation_key", violation_key, owner=name),
-            check_nested_key("episode_violations_key", episode_violations_key, owner=name),
-            check_nested_key("total_violations_key", total_violations_key, owner=name),
+            optional("episode_violations_key", episode_violations_key),
+            optional("total_violations_key", total_violations_key),
         ]
         super().__init__(
-            in_keys=[check_nested_key("in_key", in_key, owner=name)], out_keys=out_keys
+            in_keys=[check_nested_key("in_key", in_key, owner=name)],
+            out_keys=[key for key in keys if key is not None],
         )
         self._in_key = self.in_keys[0]
         self._in_key_repr = repr(self._in_key)  # the NaN message's subject, made once
-        self._violation_key, self._episode_key, self._total_key = self.out_keys
+        self._violation_key, self._episode_key, self._total_key = keys
         # shape [0] means "not sized yet"; the first step sizes it to the batch
         self.register_buffer("total_violations", torch.zeros(0, dtype=torch.int64))
         self._scalars = ScalarTensors()
@@ -161,8 +172,8 @@ class ViolationCounter(Transform):
         threshold: float = 0.0,
         terminate_on_violation: bool = False,
         violation_key: NestedKey = "violation",
-        episode_violations_key: NestedKey = "episode_violations",
-        total_violations_key: NestedKey = "total_violations",
+        episode_violations_key: NestedKey | None = "episode_violations",
+        total_violations_key: NestedKey | None = "total_violations",
     ) -> ViolationCounter:
         """A counter that reads violations from a per-step cost: ``cost > threshold``.
 
@@ -279,8 +290,11 @@ class ViolationCounter(Transform):
                 return next_tensordict
             raise missing_key(self, self._in_key, next_tensordict)
         batch_size = next_tensordict.batch_size
+        episode_key = self._episode_key
+        previous = None if episode_key is None else tensordict.get(episode_key, None)
+        if not batch_size and self._one_state(value, previous, next_tensordict):
+            return next_tensordict
         violation = self._flags(value, batch_size)
-        previous = tensordict.get(self._episode_key, None)
         # bool + int64 promotes to int64: no separate cast of the flags is needed
         if previous is None:
             episode = violation.long()
@@ -302,14 +316,77 @@ class ViolationCounter(Transform):
             total.add_(violation.to(total.device))
             written = total.to(violation.device)
         next_tensordict.set(self._violation_key, violation)
-        next_tensordict.set(self._episode_key, episode)
-        next_tensordict.set(self._total_key, written)
+        if episode_key is not None:
+            next_tensordict.set(episode_key, episode)
+        if self._total_key is not None:
+            next_tensordict.set(self._total_key, written)
         if self.terminate_on_violation:
             for key in self._done_keys:
                 flag = next_tensordict.get(key, None)
                 if flag is not None:
                     next_tensordict.set(key, flag | violation.reshape(flag.shape))
         return next_tensordict
+
+    def _one_state(
+        self,
+        value: torch.Tensor,
+        previous: torch.Tensor | None,
+        next_tensordict: TensorDictBase,
+    ) -> bool:
+        """One env's step on Python numbers: writes the three entries and returns ``True``,
+        or returns ``False`` (writing nothing) where the tensor path must run.
+
+        On one state each of the step's four tensor operations costs more dispatch than
+        arithmetic. The comparison is made against the threshold rounded to the value's
+        dtype, as torch compares, and the counts are the same integers, so the entries are
+        those of the tensor path (the same values, dtypes and shapes); the buffer is only
+        written on a violation. Only the common case takes this path: a float32 or float64
+        value and int64 counts on the CPU, a number (not NaN, whose error the tensor path
+        raises), a total already sized for the batch, no ``terminate_on_violation``.
+        """
+        dtype = value.dtype
+        total = self._buffers["total_violations"]
+        if (
+            (dtype is not torch.float32 and dtype is not torch.float64)
+            or value.numel() != 1
+            or value.ndim > 1
+            or not value.is_cpu
+            or total.shape
+            or not total.is_cpu
+            or self.terminate_on_violation
+            or torch.compiler.is_compiling()
+        ):
+            return False
+        if previous is not None and (
+            previous.dtype is not torch.int64 or previous.numel() != 1 or not previous.is_cpu
+        ):
+            return False
+        try:
+            x = value.item()
+            count = 0 if previous is None else previous.item()
+            before = total.item()
+        except RuntimeError:  # a tensor without data (a fake or functorch tensor)
+            return False
+        if math.isnan(x):
+            return False
+        threshold = self.threshold
+        if dtype is torch.float32:
+            try:
+                threshold = _float32.f32(threshold)
+            except _float32.Unsupported:
+                return False
+        violated = x > threshold if self.use_cost else x <= threshold
+        if violated:
+            count += 1
+            before += 1
+            total.fill_(before)
+        tensor = _float32.tensor
+        next_tensordict.set(self._violation_key, tensor(violated, torch.bool))
+        if self._episode_key is not None:
+            next_tensordict.set(self._episode_key, tensor(count, torch.int64))
+        if self._total_key is not None:
+            next_tensordict.set(self._total_key, tensor(before, torch.int64))
+        return True
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
@@ -321,7 +398,10 @@ class ViolationCounter(Transform):
             leaf = next(iter(tensordict_reset.values(True, True)), None)
             device = leaf.device if isinstance(leaf, torch.Tensor) else None
         mask = reset_mask(tensordict, parent_reset_keys(self), batch_size)
-        previous = None if tensordict is None else tensordict.get(self._episode_key, None)
+        episode_key = self._episode_key
+        previous = (
+            None if tensordict is None or episode_key is None else tensordict.get(episode_key, None)
+        )
         if previous is None or mask is None:
             episode = torch.zeros(batch_size, dtype=torch.int64, device=device)
         else:
@@ -346,8 +426,10 @@ class ViolationCounter(Transform):
         else:
             flags = flags.reshape(batch_size) & ~mask.to(flags.device)
         tensordict_reset.set(self._violation_key, flags)
-        tensordict_reset.set(self._episode_key, episode)
-        tensordict_reset.set(self._total_key, total)
+        if episode_key is not None:
+            tensordict_reset.set(episode_key, episode)
+        if self._total_key is not None:
+            tensordict_reset.set(self._total_key, total)
         return tensordict_reset
 
     def _reset_on_native_autoreset(
@@ -376,13 +458,15 @@ class ViolationCounter(Transform):
         observation_spec[self._violation_key] = Categorical(
             2, shape=observation_spec.shape, dtype=torch.bool, device=observation_spec.device
         )
-        observation_spec[self._episode_key] = self._count_spec(observation_spec)
-        observation_spec[self._total_key] = self._count_spec(observation_spec)
+        for key in (self._episode_key, self._total_key):
+            if key is not None:
+                observation_spec[key] = self._count_spec(observation_spec)
         return observation_spec
 
     def transform_state_spec(self, state_spec: Composite) -> Composite:
         # the episode count is read back from the root tensordict on the next step and reset
-        state_spec[self._episode_key] = self._count_spec(state_spec)
+        if self._episode_key is not None:
+            state_spec[self._episode_key] = self._count_spec(state_spec)
         return state_spec
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
