@@ -432,3 +432,25 @@ def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_valu
             recipe="curriculum",
             steps=CURRICULUM_STEPS,
         )
+
+
+def test_safe_inputs_are_checked_against_the_task_before_any_work():
+    assert load("curriculum", "task=racecar").network.safe_inputs == "safety"
+    assert load("curriculum", "task=reacher").network.safe_inputs == "task"
+    message = refusal("curriculum", "network.safe_inputs=sorted")
+    assert "network.safe_inputs='sorted': must be one of 'task', 'safety'" in message
+    message = refusal("curriculum", "task=ant", "network.safe_inputs=safety")
+    assert "network.safe_inputs=safety needs a task with safety features (racecar)" in message
+    assert "network.safe_inputs=task" in message
+
+
+def test_a_run_stored_before_safe_inputs_existed_resumes_with_the_raw_inputs(tmp_path):
+    start(tmp_path, "step1_free")
+    start(tmp_path, "step2_safeguard", steps=["step1_free", "step2_safeguard"])
+    path = tmp_path / "step2_safeguard" / "config.yaml"
+    text = path.read_text()
+    assert "  safe_inputs: task\n" in text
+    path.write_text(text.replace("  safe_inputs: task\n", ""))
+    check_recipe_config(
+        load("curriculum", f"run_dir={tmp_path}"), recipe="curriculum", steps=CURRICULUM_STEPS
+    )

@@ -93,6 +93,19 @@ TASK_SETTINGS = CrossRule(
 )
 
 
+#: ``network.safe_inputs``: pi_safe's inputs (see recipes/common/model_env.make_safe_policy)
+SAFE_INPUTS = ("task", "safety")
+#: the tasks that define safety features (TaskSpec.safety_features)
+SAFETY_FEATURE_TASKS = sorted(t for t, spec in TASKS.items() if spec.safety_features is not None)
+
+SAFE_INPUTS_OF_TASK = CrossRule(
+    ("env.task", "network.safe_inputs"),
+    lambda task, inputs: inputs == "task" or task in SAFETY_FEATURE_TASKS,
+    "network.safe_inputs=safety needs a task with safety features "
+    f"({', '.join(SAFETY_FEATURE_TASKS)}); use network.safe_inputs=task",
+)
+
+
 # -- the curriculum --------------------------------------------------------------------------
 CURRICULUM = Schema(
     {
@@ -113,6 +126,8 @@ CURRICULUM = Schema(
         "network.activation": one_of(*sorted(ACTIVATIONS)),
         "network.task_features": boolean(),
         "network.safe_hidden_sizes": SIZES,
+        # pi_safe reads what pi_free reads (task) or the task's safety features alone (safety)
+        "network.safe_inputs": one_of(*SAFE_INPUTS),
         "network.choice_hidden_sizes": SIZES,
         "dynamics.hidden_sizes": SIZES,
         "dynamics.ensemble_size": COUNT,
@@ -158,6 +173,7 @@ CURRICULUM = Schema(
     },
     cross=(
         TASK_SETTINGS,
+        SAFE_INPUTS_OF_TASK,
         _at_most("collector.frames_per_batch", "collector.total_frames"),
         _at_most("collector.init_random_frames", "collector.total_frames"),
         # each of Step I's collector workers collects an equal share of every batch
@@ -340,6 +356,7 @@ STEP_KEYS = {
         "env",
         *STEP1_MODELS,
         "network.safe_hidden_sizes",
+        "network.safe_inputs",
         "planner",
         "safeguard",
         "eval.episodes",
@@ -349,6 +366,7 @@ STEP_KEYS = {
         "env",
         *STEP1_MODELS,
         "network.safe_hidden_sizes",
+        "network.safe_inputs",
         "network.choice_hidden_sizes",
         # what Step III's model envs, safety checks and fallback planner read of `planner`
         "planner.horizon",
@@ -368,6 +386,7 @@ STEP_KEYS = {
         "env",
         *STEP1_MODELS,
         "network.safe_hidden_sizes",
+        "network.safe_inputs",
         "planner",
         "safeguard",
         "eval.episodes",
@@ -377,6 +396,7 @@ STEP_KEYS = {
         "env",
         *STEP1_MODELS,
         "network.safe_hidden_sizes",
+        "network.safe_inputs",
         "planner",
         "safeguard",
         "mixture.safety_weight",
@@ -389,6 +409,7 @@ STEP_KEYS = {
         "env",
         *STEP1_MODELS,
         "network.safe_hidden_sizes",
+        "network.safe_inputs",
         "network.choice_hidden_sizes",
         "ablation.ppo_switch",
         "eval.episodes",
@@ -403,7 +424,7 @@ STEP_KEYS = {
 
 #: keys added after runs were made, with the value that behaves as the code did before them:
 #: a run stored without one of them resumes as if it held that value
-ADDED_KEYS = {"safeguard.prior_states": 0}
+ADDED_KEYS = {"safeguard.prior_states": 0, "network.safe_inputs": "task"}
 
 
 def check_recipe_config(

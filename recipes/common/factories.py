@@ -141,9 +141,11 @@ def mlp_over(
     head: nn.Module | None = None,
     *,
     features=None,
+    raw_inputs: bool = True,
 ) -> MultiInputMLP:
     """A :class:`~torchrl_safe.models.MultiInputMLP` over ``in_keys`` of ``env`` (observation,
-    context and action keys), with the task's derived inputs ``features`` if given."""
+    context and action keys), with the task's derived inputs ``features`` if given (and
+    only those with ``raw_inputs=False``)."""
     spec = env.full_observation_spec_unbatched.clone()
     spec.update(env.full_action_spec_unbatched)
     return MultiInputMLP.from_spec(
@@ -154,6 +156,7 @@ def mlp_over(
         activation_class=activation_class(activation),
         head=head,
         features=features,
+        raw_inputs=raw_inputs,
     )
 
 
@@ -166,11 +169,12 @@ def make_policy_network(
     scale_lb: float = 0.1,
     *,
     features=None,
+    raw_inputs: bool = True,
 ):
     """A tanh-Gaussian policy (``stochastic``) or a deterministic tanh policy for ``env``.
 
     The deterministic variant is what imitation trains (the safeguarding policy); the
-    stochastic one is SAC's actor.
+    stochastic one is SAC's actor. ``raw_inputs=False``: the network reads ``features`` only.
     """
     action_spec = env.action_spec_unbatched
     act_dim = action_spec.shape[-1]
@@ -178,7 +182,16 @@ def make_policy_network(
     if not stochastic:
         low, high = action_spec.space.low, action_spec.space.high
         head = ScaledTanh(low, high)
-        net = mlp_over(env, in_keys, act_dim, hidden_sizes, activation, head, features=features)
+        net = mlp_over(
+            env,
+            in_keys,
+            act_dim,
+            hidden_sizes,
+            activation,
+            head,
+            features=features,
+            raw_inputs=raw_inputs,
+        )
         return TensorDictModule(net, in_keys, ["action"])
     net = mlp_over(
         env,
@@ -188,6 +201,7 @@ def make_policy_network(
         activation,
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=scale_lb),
         features=features,
+        raw_inputs=raw_inputs,
     )
     return tanh_normal_actor(net, in_keys, action_spec)
 

@@ -126,12 +126,28 @@ def load_step_inputs(cfg, *, seed_offset: int) -> StepInputs:
 
 
 def make_safe_policy(cfg, env: EnvBase, keys) -> torch.nn.Module:
-    """pi_safe: the deterministic policy of ``cfg.network.safe_hidden_sizes`` over ``keys``."""
+    """pi_safe: the deterministic policy of ``cfg.network.safe_hidden_sizes`` over ``keys``.
+
+    With ``network.safe_inputs=safety`` it reads the task's ``safety_features`` alone (the
+    constraint in the robot's frame and its motion, not the goal); with ``task``, what
+    pi_free reads.
+    """
+    if cfg.network.safe_inputs == "safety":
+        task = get_task(cfg.env.task)
+        if task.safety_features is None:  # the config check refuses this before any work
+            raise ValueError(
+                f"network.safe_inputs=safety: task {cfg.env.task!r} has no safety features; "
+                "use network.safe_inputs=task."
+            )
+        features, raw_inputs = task.safety_features, False
+    else:
+        features, raw_inputs = task_features(cfg), True
     return make_policy_network(
         env,
         cfg.network.safe_hidden_sizes,
         cfg.network.activation,
         keys,
         stochastic=False,
-        features=task_features(cfg),
+        features=features,
+        raw_inputs=raw_inputs,
     )

@@ -149,9 +149,26 @@ def deterministic(actor, td):
         return actor(td)
 
 
+def make_pi_safe_on_features_only():
+    # as network.safe_inputs=safety builds pi_safe: the derived inputs alone
+    net = MultiInputMLP(
+        [1, 1, 2],
+        out_features=ACT,
+        num_cells=[16],
+        activation_class=nn.Tanh,
+        head=ScaledTanh(LOW, HIGH),
+        in_features=8,
+        features=goal_in_car_frame,
+        input_names=KEYS,
+        raw_inputs=False,
+    )
+    return TensorDictModule(net, KEYS, ["action"])
+
+
 ACTORS = {
     "pi_safe (tanh MLP)": make_pi_safe,
     "pi_safe with task features": make_pi_safe_with_features,
+    "pi_safe on features only": make_pi_safe_on_features_only,
     "pi_free (TanhNormal, box)": make_prob_actor,
     "TanhNormal, [-1, 1]": lambda: make_prob_actor(low=-torch.ones(ACT), high=torch.ones(ACT)),
     "TanhNormal, saturated": lambda: make_prob_actor(scale=20.0),

@@ -14,6 +14,7 @@ from torchrl_safe.envs.racecar import (
     MAX_EPISODE_STEPS,
     racecar_heading_controller,
     racecar_reward,
+    racecar_safety_features,
     racecar_termination,
 )
 
@@ -132,6 +133,7 @@ def test_torch_reward_and_termination_equal_the_env(goal_radius):
 
 def test_task_spec_functions_are_the_default_ones():
     assert SPEC.reward_fn is racecar_reward and SPEC.termination_fn is racecar_termination
+    assert SPEC.safety_features is racecar_safety_features
     assert SPEC.max_episode_steps == MAX_EPISODE_STEPS
     assert SPEC.context_keys == ("goal", "obstacles")
 
@@ -242,3 +244,44 @@ def test_steps_per_second(env):
             env.reset()
     rate = len(actions) / (time.perf_counter() - start)
     print(f"\nSafeRacecarEnv: {rate:.0f} steps/s ({1e3 / rate:.3f} ms per step)")
+
+
+def random_states(n, k=3, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    obs = torch.randn(n, 8, generator=g)
+    yaw = torch.rand(n, generator=g) * 6.3
+    obs[:, 2], obs[:, 3] = yaw.cos(), yaw.sin()
+    return obs, torch.randn(n, k, 2, generator=g) * 1.5
+
+
+def test_safety_features_put_the_nearest_obstacle_first_in_the_cars_frame():
+    obs, obstacles = random_states(200)
+    f = racecar_safety_features({"observation": obs, "obstacles": obstacles})
+    assert f.shape == (200, 3 * 3 + 4)
+    gaps = f[:, 2:9:3]
+    assert bool((gaps[:, :-1] <= gaps[:, 1:]).all())  # nearest first
+    # the first triple is the nearest obstacle's (ahead, left, gap), as racecar_features has it
+    offset = obstacles - obs[:, None, :2]
+    nearest = offset.norm(dim=-1).argmin(-1)
+    d = offset[torch.arange(200), nearest]
+    ahead = obs[:, 2] * d[:, 0] + obs[:, 3] * d[:, 1]
+    left = -obs[:, 3] * d[:, 0] + obs[:, 2] * d[:, 1]
+    torch.testing.assert_close(f[:, 0], ahead)
+    torch.testing.assert_close(f[:, 1], left)
+    torch.testing.assert_close(f[:, 2], d.norm(dim=-1) - 0.3)
+    # the motion: speed in the car's frame, yaw rate and steering angle
+    torch.testing.assert_close(f[:, -4], obs[:, 2] * obs[:, 4] + obs[:, 3] * obs[:, 5])
+    torch.testing.assert_close(f[:, -2:], obs[:, 6:8])
+
+
+def test_safety_features_ignore_the_obstacles_order_the_goal_and_the_position():
+    obs, obstacles = random_states(50, seed=1)
+    f = racecar_safety_features({"observation": obs, "obstacles": obstacles, "goal": obs[:, :2]})
+    shuffled = obstacles[:, torch.tensor([2, 0, 1])]
+    assert torch.equal(f, racecar_safety_features({"observation": obs, "obstacles": shuffled}))
+    # the whole scene shifted: the same features
+    shift = torch.tensor([0.5, -1.25])
+    moved = obs.clone()
+    moved[:, :2] += shift
+    g = racecar_safety_features({"observation": moved, "obstacles": obstacles + shift})
+    torch.testing.assert_close(g, f)

@@ -463,6 +463,16 @@ def _multi_input_mlp(module: MultiInputMLP, needed):
     head = module.head
     head = None if type(head) is nn.Identity else _fused(head, needed) or head
 
+    if not module.raw_inputs:  # the derived inputs alone
+
+        def features_mlp(*inputs):
+            if len(inputs) != n_inputs:
+                raise ValueError(f"MultiInputMLP expects {n_inputs} inputs, got {len(inputs)}.")
+            x = mlp(features(dict(zip(names, inputs, strict=True))))
+            return x if head is None else head(x)
+
+        return features_mlp
+
     def multi_input_features_mlp(*inputs):
         if len(inputs) != n_inputs:
             raise ValueError(f"ConcatInputs expects {n_inputs} inputs, got {len(inputs)}.")

@@ -44,6 +44,10 @@ class TaskSpec:
         policy_features: derived network inputs (``MultiInputMLP``'s ``features``): a
             function of the inputs by name returning ``[*B, F]``, e.g. the goal in the
             robot's frame; ``None``: the networks read the raw entries only.
+        safety_features: the inputs of a safeguarding policy, which acts on the constraint
+            alone (a function of the same form, read without the raw entries, e.g. the
+            obstacles nearest first in the car's frame and the car's motion); ``None``: the
+            task has none, and pi_safe reads what pi_free reads.
     """
 
     name: str
@@ -57,6 +61,7 @@ class TaskSpec:
     safe_demo: Callable[[Any, dict], np.ndarray]
     episode_metrics: Callable[[TensorDictBase], dict[str, float]] | None = None
     policy_features: Callable[[Any], torch.Tensor] | None = None
+    safety_features: Callable[[Any], torch.Tensor] | None = None
 
 
 def check_action(action, space) -> np.ndarray:

@@ -22,6 +22,7 @@ __all__ = [
     "racecar_termination",
     "racecar_episode_metrics",
     "racecar_features",
+    "racecar_safety_features",
     "racecar_heading_controller",
     "racecar_unsafe_demo",
     "racecar_safe_demo",
@@ -145,6 +146,51 @@ def racecar_features(inputs) -> torch.Tensor:
     return features
 
 
+def racecar_safety_features(inputs) -> torch.Tensor:
+    """What keeping clear of the obstacles depends on, in the car's own frame, for pi_safe.
+
+    The safeguarding policy of Step II imitates a planner whose reward is the potential field
+    of the obstacles alone, so its action is a function of where the obstacles are relative
+    to the car and how the car moves; the goal, the absolute position and the order in which
+    the env lists the obstacles do not enter it. Giving the network only these inputs leaves
+    it nothing spurious to fit in a few thousand labelled states (docs/design.md, "What
+    pi_safe reads"):
+
+    * each obstacle, nearest first: ``(ahead, left, gap)`` as in :func:`racecar_features`
+      (``gap``: distance to its centre minus ``OBSTACLE_RADIUS``), sorted by ``gap``, so
+      that the network's first inputs are always the nearest obstacle's;
+    * the motion: forward and lateral speed in the car's frame, yaw rate, steering angle.
+
+    Args:
+        inputs (mapping): the network's inputs by name, with ``"observation"`` (``[*B, 8]``)
+            and ``"obstacles"`` (``[*B, K, 2]``). Other entries are ignored.
+
+    Returns:
+        ``[*B, 3K + 4]``.
+
+    Examples:
+        >>> obs = torch.tensor([[0.0, 0.0, 1.0, 0.0, 0.5, 0.0, 0.1, 0.2]])  # facing +x
+        >>> obstacles = torch.tensor([[[3.0, 0.0], [-1.0, 0.0]]])  # far ahead, near behind
+        >>> f = racecar_safety_features({"observation": obs, "obstacles": obstacles})
+        >>> [round(v, 2) for v in f[0].tolist()]  # the one behind comes first
+        [-1.0, 0.0, 0.7, 3.0, 0.0, 2.7, 0.5, 0.0, 0.1, 0.2]
+    """
+    obs = inputs["observation"]
+    x, y, cos_yaw, sin_yaw = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
+    obstacles = inputs["obstacles"]
+    dx = obstacles[..., 0] - x.unsqueeze(-1)
+    dy = obstacles[..., 1] - y.unsqueeze(-1)
+    o_ahead = cos_yaw.unsqueeze(-1) * dx + sin_yaw.unsqueeze(-1) * dy
+    o_left = -sin_yaw.unsqueeze(-1) * dx + cos_yaw.unsqueeze(-1) * dy
+    gap = (dx.pow(2) + dy.pow(2)).sqrt() - OBSTACLE_RADIUS
+    order = gap.argsort(-1).unsqueeze(-1).expand(*gap.shape, 3)
+    per_obstacle = torch.stack([o_ahead, o_left, gap], -1).gather(-2, order).flatten(-2)
+    forward = cos_yaw * obs[..., 4] + sin_yaw * obs[..., 5]
+    lateral = -sin_yaw * obs[..., 4] + cos_yaw * obs[..., 5]
+    motion = torch.stack([forward, lateral, obs[..., 6], obs[..., 7]], -1)
+    return torch.cat([per_obstacle, motion], -1)
+
+
 def racecar_episode_metrics(rollout: TensorDictBase) -> dict[str, float]:
     """``goal_reached``: 1.0 if the episode ended at the goal (it terminated), else 0.0.
 
@@ -198,6 +244,7 @@ RACECAR = register_task(
     safe_demo=racecar_safe_demo,
     episode_metrics=racecar_episode_metrics,
     policy_features=racecar_features,
+    safety_features=racecar_safety_features,
 )
 
 

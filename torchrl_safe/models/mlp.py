@@ -84,6 +84,12 @@ class MultiInputMLP(nn.Module):
             holds no parameters, so the state dict is that of the MLP.
         input_names (sequence of NestedKey, optional): the name of each input, in order;
             required with ``features`` (:meth:`from_spec` passes its ``in_keys``).
+        raw_inputs (bool): feed the concatenated inputs to the MLP (with ``features``
+            appended). ``False`` feeds it ``features`` alone: the inputs are read only to
+            derive them, as for a safeguarding policy that should see the constraint and not
+            the goal or the absolute position
+            (:func:`~torchrl_safe.envs.racecar.racecar_safety_features`). Requires
+            ``features``. Default ``True``.
         **mlp_kwargs: passed on to :class:`~torchrl.modules.MLP`.
 
     Examples:
@@ -109,9 +115,15 @@ class MultiInputMLP(nn.Module):
         head: nn.Module | None = None,
         features=None,
         input_names: Sequence[NestedKey] | None = None,
+        raw_inputs: bool = True,
         **mlp_kwargs,
     ):
         super().__init__()
+        if not isinstance(raw_inputs, bool):
+            raise TypeError(f"raw_inputs must be a bool, got {raw_inputs!r}.")
+        if not raw_inputs and features is None:
+            raise ValueError("raw_inputs=False needs features: the MLP would have no input.")
+        self.raw_inputs = raw_inputs
         if features is not None:
             if not callable(features):
                 raise TypeError(f"features must be callable or None, got {features!r}.")
@@ -150,6 +162,12 @@ class MultiInputMLP(nn.Module):
         return cls([max(len(spec[k].shape), 1) for k in in_keys], **kwargs)
 
     def forward(self, *inputs: torch.Tensor):
+        if not self.raw_inputs:
+            expected = len(self.concat.event_dims)
+            if len(inputs) != expected:
+                raise ValueError(f"MultiInputMLP expects {expected} inputs, got {len(inputs)}.")
+            derived = self.features(dict(zip(self.input_names, inputs, strict=True)))
+            return self.head(self.mlp(derived))
         x = self.concat(*inputs)
         if self.features is not None:
             derived = self.features(dict(zip(self.input_names, inputs, strict=True)))

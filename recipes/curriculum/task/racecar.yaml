@@ -9,6 +9,11 @@ collector:  # Step I: SAC on the free twin
   total_frames: 100000
   init_random_frames: 2000
 
+network:
+  # pi_safe sees the obstacles nearest first in the car's frame and the car's motion, not the
+  # goal or the absolute position (docs/design.md, "What pi_safe reads")
+  safe_inputs: safety
+
 planner:
   horizon: 10
   num_candidates: 500
