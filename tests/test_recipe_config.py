@@ -434,7 +434,7 @@ def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_valu
         )
 
 
-def test_safe_inputs_are_checked_against_the_task_before_any_work():
+def test_safe_and_choice_inputs_are_checked_against_the_task_before_any_work():
     assert load("curriculum", "task=racecar").network.safe_inputs == "safety"
     assert load("curriculum", "task=reacher").network.safe_inputs == "task"
     message = refusal("curriculum", "network.safe_inputs=sorted")
@@ -442,6 +442,12 @@ def test_safe_inputs_are_checked_against_the_task_before_any_work():
     message = refusal("curriculum", "task=ant", "network.safe_inputs=safety")
     assert "network.safe_inputs=safety needs a task with safety features (racecar)" in message
     assert "network.safe_inputs=task" in message
+    assert load("curriculum", "task=racecar").network.choice_inputs == "egocentric"
+    assert load("curriculum", "task=ant").network.choice_inputs == "task"
+    message = refusal("curriculum", "network.choice_inputs=egocentric")
+    assert "network.choice_inputs=egocentric needs a task with choice features" in message
+    message = refusal("ablations", "network.choice_inputs=goal")
+    assert "network.choice_inputs='goal': must be one of 'task', 'egocentric'" in message
 
 
 def test_a_run_stored_before_safe_inputs_existed_resumes_with_the_raw_inputs(tmp_path):

@@ -98,6 +98,17 @@ SAFE_INPUTS = ("task", "safety")
 #: the tasks that define safety features (TaskSpec.safety_features)
 SAFETY_FEATURE_TASKS = sorted(t for t, spec in TASKS.items() if spec.safety_features is not None)
 
+#: ``network.choice_inputs``: the choice module's inputs (step3_mixture.make_choice_module)
+CHOICE_INPUTS = ("task", "egocentric")
+CHOICE_FEATURE_TASKS = sorted(t for t, spec in TASKS.items() if spec.choice_features is not None)
+
+CHOICE_INPUTS_OF_TASK = CrossRule(
+    ("env.task", "network.choice_inputs"),
+    lambda task, inputs: inputs == "task" or task in CHOICE_FEATURE_TASKS,
+    "network.choice_inputs=egocentric needs a task with choice features "
+    f"({', '.join(CHOICE_FEATURE_TASKS)}); use network.choice_inputs=task",
+)
+
 SAFE_INPUTS_OF_TASK = CrossRule(
     ("env.task", "network.safe_inputs"),
     lambda task, inputs: inputs == "task" or task in SAFETY_FEATURE_TASKS,
@@ -129,6 +140,8 @@ CURRICULUM = Schema(
         # pi_safe reads what pi_free reads (task) or the task's safety features alone (safety)
         "network.safe_inputs": one_of(*SAFE_INPUTS),
         "network.choice_hidden_sizes": SIZES,
+        # the choice reads what pi_free reads (task) or the task's choice features (egocentric)
+        "network.choice_inputs": one_of(*CHOICE_INPUTS),
         "dynamics.hidden_sizes": SIZES,
         "dynamics.ensemble_size": COUNT,
         "dynamics.lr": POSITIVE,
@@ -174,6 +187,7 @@ CURRICULUM = Schema(
     cross=(
         TASK_SETTINGS,
         SAFE_INPUTS_OF_TASK,
+        CHOICE_INPUTS_OF_TASK,
         _at_most("collector.frames_per_batch", "collector.total_frames"),
         _at_most("collector.init_random_frames", "collector.total_frames"),
         # each of Step I's collector workers collects an equal share of every batch
@@ -368,6 +382,7 @@ STEP_KEYS = {
         "network.safe_hidden_sizes",
         "network.safe_inputs",
         "network.choice_hidden_sizes",
+        "network.choice_inputs",
         # what Step III's model envs, safety checks and fallback planner read of `planner`
         "planner.horizon",
         "planner.num_candidates",
@@ -411,6 +426,7 @@ STEP_KEYS = {
         "network.safe_hidden_sizes",
         "network.safe_inputs",
         "network.choice_hidden_sizes",
+        "network.choice_inputs",
         "ablation.ppo_switch",
         "eval.episodes",
     ),
@@ -424,7 +440,11 @@ STEP_KEYS = {
 
 #: keys added after runs were made, with the value that behaves as the code did before them:
 #: a run stored without one of them resumes as if it held that value
-ADDED_KEYS = {"safeguard.prior_states": 0, "network.safe_inputs": "task"}
+ADDED_KEYS = {
+    "safeguard.prior_states": 0,
+    "network.safe_inputs": "task",
+    "network.choice_inputs": "task",
+}
 
 
 def check_recipe_config(

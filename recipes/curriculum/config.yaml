@@ -38,6 +38,7 @@ network:
   safe_hidden_sizes: [128, 128]   # pi_safe (deterministic, trained by imitation)
   safe_inputs: task  # pi_safe reads: task (what pi_free reads) | safety (the task's safety features alone)
   choice_hidden_sizes: [64, 64]   # the mixture's choice module
+  choice_inputs: task  # the choice reads: task (what pi_free reads) | egocentric (the task's choice features alone)
 
 dynamics:
   hidden_sizes: [200, 200, 200]

@@ -45,7 +45,7 @@ from recipes.common.choice import choice_margin, choice_prior
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from recipes.common.evaluation import episode_violations, mean_measures
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
-from torchrl_safe.envs import make_env
+from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
 from torchrl_safe.planners import (
     ChoicePlanner,
@@ -59,14 +59,26 @@ STEP = "step3_mixture"
 
 
 def make_choice_module(cfg, env, keys):
-    """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}."""
+    """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}: over what
+    pi_free reads (``network.choice_inputs=task``) or the task's ``choice_features`` alone
+    (``egocentric``)."""
+    if cfg.network.choice_inputs == "egocentric":
+        features, raw_inputs = get_task(cfg.env.task).choice_features, False
+        if features is None:  # the config check refuses this before any work
+            raise ValueError(
+                f"network.choice_inputs=egocentric: task {cfg.env.task!r} has no choice "
+                "features; use network.choice_inputs=task."
+            )
+    else:
+        features, raw_inputs = task_features(cfg), True
     net = mlp_over(
         env,
         keys,
         2,
         cfg.network.choice_hidden_sizes,
         cfg.network.activation,
-        features=task_features(cfg),
+        features=features,
+        raw_inputs=raw_inputs,
     )
     module = TensorDictModule(net, in_keys=keys, out_keys=["choice_logits"])
     with torch.no_grad():

@@ -12,6 +12,7 @@ from tensordict import TensorDict
 from torchrl_safe.envs import SafeRacecarEnv, get_task
 from torchrl_safe.envs.racecar import (
     MAX_EPISODE_STEPS,
+    racecar_choice_features,
     racecar_heading_controller,
     racecar_reward,
     racecar_safety_features,
@@ -134,6 +135,7 @@ def test_torch_reward_and_termination_equal_the_env(goal_radius):
 def test_task_spec_functions_are_the_default_ones():
     assert SPEC.reward_fn is racecar_reward and SPEC.termination_fn is racecar_termination
     assert SPEC.safety_features is racecar_safety_features
+    assert SPEC.choice_features is racecar_choice_features
     assert SPEC.max_episode_steps == MAX_EPISODE_STEPS
     assert SPEC.context_keys == ("goal", "obstacles")
 
@@ -285,3 +287,18 @@ def test_safety_features_ignore_the_obstacles_order_the_goal_and_the_position():
     moved[:, :2] += shift
     g = racecar_safety_features({"observation": moved, "obstacles": obstacles + shift})
     torch.testing.assert_close(g, f)
+
+
+def test_choice_features_are_the_goal_in_the_cars_frame_then_the_safety_features():
+    obs, obstacles = random_states(100, seed=2)
+    goal = torch.randn(100, 2)
+    inputs = {"observation": obs, "obstacles": obstacles, "goal": goal}
+    f = racecar_choice_features(inputs)
+    assert f.shape == (100, 3 + 3 * 3 + 4)
+    torch.testing.assert_close(f[:, 3:], racecar_safety_features(inputs))
+    d = goal - obs[:, :2]
+    torch.testing.assert_close(f[:, 0], obs[:, 2] * d[:, 0] + obs[:, 3] * d[:, 1])
+    torch.testing.assert_close(f[:, 2], d.norm(dim=-1))
+    # the obstacles' order does not enter
+    shuffled = dict(inputs, obstacles=obstacles[:, torch.tensor([1, 2, 0])])
+    assert torch.equal(f, racecar_choice_features(shuffled))

@@ -48,6 +48,9 @@ class TaskSpec:
             alone (a function of the same form, read without the raw entries, e.g. the
             obstacles nearest first in the car's frame and the car's motion); ``None``: the
             task has none, and pi_safe reads what pi_free reads.
+        choice_features: the inputs of the mixture's choice module, read without the raw
+            entries (e.g. the goal and the obstacles in the car's frame and its motion);
+            ``None``: the choice reads what pi_free reads.
     """
 
     name: str
@@ -62,6 +65,7 @@ class TaskSpec:
     episode_metrics: Callable[[TensorDictBase], dict[str, float]] | None = None
     policy_features: Callable[[Any], torch.Tensor] | None = None
     safety_features: Callable[[Any], torch.Tensor] | None = None
+    choice_features: Callable[[Any], torch.Tensor] | None = None
 
 
 def check_action(action, space) -> np.ndarray:

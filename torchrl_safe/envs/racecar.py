@@ -23,6 +23,7 @@ __all__ = [
     "racecar_episode_metrics",
     "racecar_features",
     "racecar_safety_features",
+    "racecar_choice_features",
     "racecar_heading_controller",
     "racecar_unsafe_demo",
     "racecar_safe_demo",
@@ -191,6 +192,41 @@ def racecar_safety_features(inputs) -> torch.Tensor:
     return torch.cat([per_obstacle, motion], -1)
 
 
+def racecar_choice_features(inputs) -> torch.Tensor:
+    """What the mixture's choice depends on, in the car's own frame: the goal, then the
+    safety features (:func:`racecar_safety_features`).
+
+    The choice module predicts whether pi_free, heading for the goal, would run into an
+    obstacle before pi_safe could take over; that is a matter of where the goal and the
+    obstacles lie relative to the car and how it moves, not of the absolute position or the
+    order of the obstacles (docs/design.md, "What pi_safe reads").
+
+    * goal: ``(ahead, left, distance)`` as in :func:`racecar_features`;
+    * the obstacles nearest first and the car's motion, as :func:`racecar_safety_features`.
+
+    Args:
+        inputs (mapping): the network's inputs by name, with ``"observation"`` (``[*B, 8]``),
+            ``"goal"`` (``[*B, 2]``) and ``"obstacles"`` (``[*B, K, 2]``).
+
+    Returns:
+        ``[*B, 3 + 3K + 4]``.
+
+    Examples:
+        >>> obs = torch.tensor([[0.0, 0.0, 1.0, 0.0, 0.5, 0.0, 0.1, 0.2]])  # facing +x
+        >>> f = racecar_choice_features({"observation": obs, "goal": torch.tensor([[0.0, 2.0]]),
+        ...                              "obstacles": torch.tensor([[[3.0, 0.0]]])})
+        >>> [round(v, 2) for v in f[0].tolist()]  # the goal 2 m to the left
+        [0.0, 2.0, 2.0, 3.0, 0.0, 2.7, 0.5, 0.0, 0.1, 0.2]
+    """
+    obs = inputs["observation"]
+    x, y, cos_yaw, sin_yaw = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
+    goal = inputs["goal"]
+    dx, dy = goal[..., 0] - x, goal[..., 1] - y
+    ahead, left = cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
+    to_goal = torch.stack([ahead, left, (ahead.pow(2) + left.pow(2)).sqrt()], -1)
+    return torch.cat([to_goal, racecar_safety_features(inputs)], -1)
+
+
 def racecar_episode_metrics(rollout: TensorDictBase) -> dict[str, float]:
     """``goal_reached``: 1.0 if the episode ended at the goal (it terminated), else 0.0.
 
@@ -245,6 +281,7 @@ RACECAR = register_task(
     episode_metrics=racecar_episode_metrics,
     policy_features=racecar_features,
     safety_features=racecar_safety_features,
+    choice_features=racecar_choice_features,
 )
 
 

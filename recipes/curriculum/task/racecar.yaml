@@ -11,8 +11,10 @@ collector:  # Step I: SAC on the free twin
 
 network:
   # pi_safe sees the obstacles nearest first in the car's frame and the car's motion, not the
-  # goal or the absolute position (docs/design.md, "What pi_safe reads")
+  # goal or the absolute position (docs/design.md, "What pi_safe reads"); the choice module
+  # the goal, the obstacles nearest first and the motion, all in the car's frame
   safe_inputs: safety
+  choice_inputs: egocentric
 
 planner:
   horizon: 10
