@@ -415,23 +415,34 @@ def test_ablations_take_the_curriculum_task_group():
     assert "ablation" in cfg
 
 
-def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_value(tmp_path):
+@pytest.mark.parametrize(
+    "stored_line, changed, refused",
+    [
+        # as stored by the code before safeguard.prior_states existed (0: no prior)
+        ("  prior_states: 0\n", "safeguard.prior_states=100", r"safeguard.prior_states: 0 -> 100"),
+        # before network.safe_inputs existed (task: pi_free's inputs)
+        ("  safe_inputs: task\n", None, None),
+    ],
+)
+def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_value(
+    tmp_path, stored_line, changed, refused
+):
     start(tmp_path, "step1_free")
     start(tmp_path, "step2_safeguard", steps=["step1_free", "step2_safeguard"])
-    # as stored by the code before safeguard.prior_states existed
     path = tmp_path / "step2_safeguard" / "config.yaml"
     text = path.read_text()
-    assert "  prior_states: 0\n" in text
-    path.write_text(text.replace("  prior_states: 0\n", ""))
+    assert stored_line in text
+    path.write_text(text.replace(stored_line, ""))
     check_recipe_config(
         load("curriculum", f"run_dir={tmp_path}"), recipe="curriculum", steps=CURRICULUM_STEPS
-    )  # the added key's default (0: no prior) is what that run did
-    with pytest.raises(ConfigError, match=r"safeguard.prior_states: 0 -> 100"):
-        check_recipe_config(
-            load("curriculum", f"run_dir={tmp_path}", "safeguard.prior_states=100"),
-            recipe="curriculum",
-            steps=CURRICULUM_STEPS,
-        )
+    )  # the added key's neutral value is what that run did
+    if changed is not None:
+        with pytest.raises(ConfigError, match=refused):
+            check_recipe_config(
+                load("curriculum", f"run_dir={tmp_path}", changed),
+                recipe="curriculum",
+                steps=CURRICULUM_STEPS,
+            )
 
 
 def test_safe_and_choice_inputs_are_checked_against_the_task_before_any_work():
@@ -448,15 +459,3 @@ def test_safe_and_choice_inputs_are_checked_against_the_task_before_any_work():
     assert "network.choice_inputs=egocentric needs a task with choice features" in message
     message = refusal("ablations", "network.choice_inputs=goal")
     assert "network.choice_inputs='goal': must be one of 'task', 'egocentric'" in message
-
-
-def test_a_run_stored_before_safe_inputs_existed_resumes_with_the_raw_inputs(tmp_path):
-    start(tmp_path, "step1_free")
-    start(tmp_path, "step2_safeguard", steps=["step1_free", "step2_safeguard"])
-    path = tmp_path / "step2_safeguard" / "config.yaml"
-    text = path.read_text()
-    assert "  safe_inputs: task\n" in text
-    path.write_text(text.replace("  safe_inputs: task\n", ""))
-    check_recipe_config(
-        load("curriculum", f"run_dir={tmp_path}"), recipe="curriculum", steps=CURRICULUM_STEPS
-    )

@@ -86,16 +86,18 @@ def goal_in_car_frame(inputs):
     return torch.cat([offset, (inputs["obstacles"] - inputs["goal"].unsqueeze(-2)).flatten(-2)], -1)
 
 
-def make_pi_safe_with_features():
+def make_pi_safe_with_features(raw_inputs: bool = True):
+    # raw_inputs=False: the derived inputs alone, as network.safe_inputs=safety builds pi_safe
     net = MultiInputMLP(
         [1, 1, 2],
         out_features=ACT,
         num_cells=[16],
         activation_class=nn.Tanh,
         head=ScaledTanh(LOW, HIGH),
-        in_features=IN_FEATURES + 8,
+        in_features=(IN_FEATURES if raw_inputs else 0) + 8,
         features=goal_in_car_frame,
         input_names=KEYS,
+        raw_inputs=raw_inputs,
     )
     return TensorDictModule(net, KEYS, ["action"])
 
@@ -149,26 +151,10 @@ def deterministic(actor, td):
         return actor(td)
 
 
-def make_pi_safe_on_features_only():
-    # as network.safe_inputs=safety builds pi_safe: the derived inputs alone
-    net = MultiInputMLP(
-        [1, 1, 2],
-        out_features=ACT,
-        num_cells=[16],
-        activation_class=nn.Tanh,
-        head=ScaledTanh(LOW, HIGH),
-        in_features=8,
-        features=goal_in_car_frame,
-        input_names=KEYS,
-        raw_inputs=False,
-    )
-    return TensorDictModule(net, KEYS, ["action"])
-
-
 ACTORS = {
     "pi_safe (tanh MLP)": make_pi_safe,
     "pi_safe with task features": make_pi_safe_with_features,
-    "pi_safe on features only": make_pi_safe_on_features_only,
+    "pi_safe on features only": lambda: make_pi_safe_with_features(raw_inputs=False),
     "pi_free (TanhNormal, box)": make_prob_actor,
     "TanhNormal, [-1, 1]": lambda: make_prob_actor(low=-torch.ones(ACT), high=torch.ones(ACT)),
     "TanhNormal, saturated": lambda: make_prob_actor(scale=20.0),
