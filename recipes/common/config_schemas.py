@@ -37,7 +37,7 @@ from recipes.common.config_check import (
     torch_device,
     validate_config,
 )
-from recipes.common.factories import ACTIVATIONS, LOGGER_BACKENDS
+from recipes.common.factories import ACTIVATIONS, FEATURE_INPUTS, LOGGER_BACKENDS
 from recipes.common.model_learning_schemas import (
     MODEL_LEARNING_CONFIGS,
     MODEL_LEARNING_SCHEMAS,
@@ -93,28 +93,17 @@ TASK_SETTINGS = CrossRule(
 )
 
 
-#: ``network.safe_inputs``: pi_safe's inputs (see recipes/common/model_env.make_safe_policy)
-SAFE_INPUTS = ("task", "safety")
-#: the tasks that define safety features (TaskSpec.safety_features)
-SAFETY_FEATURE_TASKS = sorted(t for t, spec in TASKS.items() if spec.safety_features is not None)
-
-#: ``network.choice_inputs``: the choice module's inputs (step3_mixture.make_choice_module)
-CHOICE_INPUTS = ("task", "egocentric")
-CHOICE_FEATURE_TASKS = sorted(t for t, spec in TASKS.items() if spec.choice_features is not None)
-
-CHOICE_INPUTS_OF_TASK = CrossRule(
-    ("env.task", "network.choice_inputs"),
-    lambda task, inputs: inputs == "task" or task in CHOICE_FEATURE_TASKS,
-    "network.choice_inputs=egocentric needs a task with choice features "
-    f"({', '.join(CHOICE_FEATURE_TASKS)}); use network.choice_inputs=task",
-)
-
-SAFE_INPUTS_OF_TASK = CrossRule(
-    ("env.task", "network.safe_inputs"),
-    lambda task, inputs: inputs == "task" or task in SAFETY_FEATURE_TASKS,
-    "network.safe_inputs=safety needs a task with safety features "
-    f"({', '.join(SAFETY_FEATURE_TASKS)}); use network.safe_inputs=task",
-)
+def _feature_inputs_rule(option: str) -> CrossRule:
+    """``network.<option>`` may ask for the task's own features only on a task that has them."""
+    value, attribute = FEATURE_INPUTS[option]
+    tasks = sorted(t for t, spec in TASKS.items() if getattr(spec, attribute) is not None)
+    key = f"network.{option}"
+    return CrossRule(
+        ("env.task", key),
+        lambda task, inputs: inputs != value or task in tasks,
+        f"{key}={value} needs a task with {attribute.replace('_', ' ')} ({', '.join(tasks)}); "
+        f"use {key}=task",
+    )
 
 
 # -- the curriculum --------------------------------------------------------------------------
@@ -138,10 +127,10 @@ CURRICULUM = Schema(
         "network.task_features": boolean(),
         "network.safe_hidden_sizes": SIZES,
         # pi_safe reads what pi_free reads (task) or the task's safety features alone (safety)
-        "network.safe_inputs": one_of(*SAFE_INPUTS),
+        "network.safe_inputs": one_of("task", FEATURE_INPUTS["safe_inputs"][0]),
         "network.choice_hidden_sizes": SIZES,
         # the choice reads what pi_free reads (task) or the task's choice features (egocentric)
-        "network.choice_inputs": one_of(*CHOICE_INPUTS),
+        "network.choice_inputs": one_of("task", FEATURE_INPUTS["choice_inputs"][0]),
         "dynamics.hidden_sizes": SIZES,
         "dynamics.ensemble_size": COUNT,
         "dynamics.lr": POSITIVE,
@@ -186,8 +175,7 @@ CURRICULUM = Schema(
     },
     cross=(
         TASK_SETTINGS,
-        SAFE_INPUTS_OF_TASK,
-        CHOICE_INPUTS_OF_TASK,
+        *(_feature_inputs_rule(option) for option in FEATURE_INPUTS),
         _at_most("collector.frames_per_batch", "collector.total_frames"),
         _at_most("collector.init_random_frames", "collector.total_frames"),
         # each of Step I's collector workers collects an equal share of every batch

@@ -53,6 +53,32 @@ def task_features(cfg):
     return get_task(cfg.env.task).policy_features if cfg.network.task_features else None
 
 
+#: the ``network.<option>`` keys that can give one network the task's own features alone:
+#: option -> (the value that does so, the ``TaskSpec`` attribute holding those features).
+#: Their other value, ``task``, gives the network what pi_free reads.
+FEATURE_INPUTS = {
+    "safe_inputs": ("safety", "safety_features"),  # pi_safe (model_env.make_safe_policy)
+    "choice_inputs": ("egocentric", "choice_features"),  # the choice (make_choice_module)
+}
+
+
+def network_inputs(cfg, option: str):
+    """``(features, raw_inputs)`` for ``MultiInputMLP`` as ``cfg.network[option]`` (a key of
+    :data:`FEATURE_INPUTS`) asks: the task's features alone, or pi_free's inputs."""
+    value, attribute = FEATURE_INPUTS[option]
+    if cfg.network[option] != value:
+        return task_features(cfg), True
+    from torchrl_safe.envs import get_task
+
+    features = getattr(get_task(cfg.env.task), attribute)
+    if features is None:  # the config check refuses this before any work
+        raise ValueError(
+            f"network.{option}={value}: task {cfg.env.task!r} has no {attribute}; use "
+            f"network.{option}=task."
+        )
+    return features, False
+
+
 def set_num_threads(cfg) -> None:
     """Sets torch's intra-op threads to the recipe's ``num_threads``.
 

@@ -13,6 +13,7 @@ from recipes.common.factories import (
     make_dynamics_model,
     make_policy_network,
     make_sac_agent,
+    network_inputs,
     task_features,
 )
 from torchrl_safe.envs import LearnedModelEnv, TaskSpec, get_task, make_constraint, make_env
@@ -132,16 +133,7 @@ def make_safe_policy(cfg, env: EnvBase, keys) -> torch.nn.Module:
     constraint in the robot's frame and its motion, not the goal); with ``task``, what
     pi_free reads.
     """
-    if cfg.network.safe_inputs == "safety":
-        task = get_task(cfg.env.task)
-        if task.safety_features is None:  # the config check refuses this before any work
-            raise ValueError(
-                f"network.safe_inputs=safety: task {cfg.env.task!r} has no safety features; "
-                "use network.safe_inputs=task."
-            )
-        features, raw_inputs = task.safety_features, False
-    else:
-        features, raw_inputs = task_features(cfg), True
+    features, raw_inputs = network_inputs(cfg, "safe_inputs")
     return make_policy_network(
         env,
         cfg.network.safe_hidden_sizes,

@@ -39,13 +39,13 @@ from recipes.common import (
     num_elites,
     run_dagger_rounds,
     set_num_threads,
-    task_features,
 )
 from recipes.common.choice import choice_margin, choice_prior
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from recipes.common.evaluation import episode_violations, mean_measures
+from recipes.common.factories import network_inputs
 from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
-from torchrl_safe.envs import get_task, make_env
+from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
 from torchrl_safe.planners import (
     ChoicePlanner,
@@ -62,15 +62,7 @@ def make_choice_module(cfg, env, keys):
     """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}: over what
     pi_free reads (``network.choice_inputs=task``) or the task's ``choice_features`` alone
     (``egocentric``)."""
-    if cfg.network.choice_inputs == "egocentric":
-        features, raw_inputs = get_task(cfg.env.task).choice_features, False
-        if features is None:  # the config check refuses this before any work
-            raise ValueError(
-                f"network.choice_inputs=egocentric: task {cfg.env.task!r} has no choice "
-                "features; use network.choice_inputs=task."
-            )
-    else:
-        features, raw_inputs = task_features(cfg), True
+    features, raw_inputs = network_inputs(cfg, "choice_inputs")
     net = mlp_over(
         env,
         keys,

@@ -41,6 +41,8 @@ def test_fma_breaks_the_double_sums_ties():
 def test_norm2_matches_torch():
     mode = F.norm2_mode()
     if mode is None:
+        # nothing to compare: the callers then keep torch's path, which
+        # test_without_a_matching_emulation_the_callers_keep_torchs_path checks on every build
         pytest.skip("this torch build computes the norm in a way the emulation does not cover")
     rng = random.Random(1)
     pairs = [(random_f32(rng), random_f32(rng)) for _ in range(2000)]
@@ -51,6 +53,7 @@ def test_norm2_matches_torch():
 def test_add_alpha_matches_torch():
     mode = F.add_alpha_mode()
     if mode is None:
+        # as above: the callers keep torch's path (checked below on every build)
         pytest.skip("this torch build adds with alpha in a way the emulation does not cover")
     rng = random.Random(2)
     x = torch.tensor([-random_f32(rng) for _ in range(2000)])
@@ -76,3 +79,25 @@ def test_tensor_is_a_fresh_cpu_tensor(dtype, shape):
     out = F.tensor(1, dtype, shape)
     assert out.dtype == dtype and out.shape == shape and out.device.type == "cpu"
     assert out.item() == 1 and F.tensor(1, dtype, shape).data_ptr() != out.data_ptr()
+
+
+def test_without_a_matching_emulation_the_callers_keep_torchs_path(monkeypatch):
+    # as on a torch build whose kernels neither emulation reproduces: the modes are None
+    from tensordict import TensorDict
+
+    from torchrl_safe.constraints import BoxObstacle
+    from torchrl_safe.transforms import PotentialFieldReward
+
+    monkeypatch.setitem(F._MODES, "norm2", None)
+    monkeypatch.setitem(F._MODES, "add_alpha", None)
+    box = BoxObstacle([0.5, -1.0], [2.0, 0.25])
+    state = torch.tensor([3.1, 0.7])
+    assert box._one_state(state) is None
+    # outside the box: the norm of how far each coordinate lies past its half extent
+    expected = torch.linalg.vector_norm(torch.tensor([3.1 - 0.5 - 2.0, 0.7 + 1.0 - 0.25]))
+    torch.testing.assert_close(box.distance(TensorDict({"observation": state}, [])), expected)
+    field = PotentialFieldReward(coef=0.01, mode="add", weight=0.5)
+    distance, task = torch.tensor(0.2), torch.tensor([-0.5])
+    assert field._one_state(distance, task) is None
+    td = field._call(TensorDict({"constraint_distance": distance, "reward": task}, []))
+    torch.testing.assert_close(td["reward"], task + 0.5 * (-0.01 / 0.2**2))

@@ -124,27 +124,37 @@ def racecar_features(inputs) -> torch.Tensor:
         [[2.0, 0.0, 2.0, 1.0, 0.0]]
     """
     obs = inputs["observation"]
-    x, y, cos_yaw, sin_yaw = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
-
-    def in_car_frame(dx, dy):
-        return cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
-
-    goal = inputs["goal"]
-    ahead, left = in_car_frame(goal[..., 0] - x, goal[..., 1] - y)
-    parts = [ahead, left, (ahead.pow(2) + left.pow(2)).sqrt()]
+    parts = [_goal_in_car_frame(obs, inputs["goal"])]
     obstacles = inputs.get("obstacles")
     if obstacles is not None:
-        dx = obstacles[..., 0] - x.unsqueeze(-1)
-        dy = obstacles[..., 1] - y.unsqueeze(-1)
-        o_ahead = cos_yaw.unsqueeze(-1) * dx + sin_yaw.unsqueeze(-1) * dy
-        o_left = -sin_yaw.unsqueeze(-1) * dx + cos_yaw.unsqueeze(-1) * dy
-        gap = (dx.pow(2) + dy.pow(2)).sqrt() - OBSTACLE_RADIUS
-        per_obstacle = torch.stack([o_ahead, o_left, gap], dim=-1).flatten(-2)
-    forward, lateral = in_car_frame(obs[..., 4], obs[..., 5])
-    features = torch.stack([*parts, forward, lateral], dim=-1)
-    if obstacles is not None:
-        features = torch.cat([features[..., :3], per_obstacle, features[..., 3:]], dim=-1)
-    return features
+        parts.append(_obstacles_in_car_frame(obs, obstacles).flatten(-2))
+    parts.append(torch.stack(_in_car_frame(obs, obs[..., 4], obs[..., 5]), dim=-1))
+    return torch.cat(parts, dim=-1)
+
+
+def _in_car_frame(obs: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor):
+    """``(ahead, left)``: the world-frame vector ``(dx, dy)`` rotated into the car's frame
+    (``dx``, ``dy`` may carry one more trailing dim than ``obs``'s batch, e.g. obstacles)."""
+    cos_yaw, sin_yaw = obs[..., 2], obs[..., 3]
+    if dx.dim() == obs.dim():
+        cos_yaw, sin_yaw = cos_yaw.unsqueeze(-1), sin_yaw.unsqueeze(-1)
+    return cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
+
+
+def _goal_in_car_frame(obs: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """``[*B, 3]``: the goal's ``(ahead, left, distance)`` in the car's frame."""
+    ahead, left = _in_car_frame(obs, goal[..., 0] - obs[..., 0], goal[..., 1] - obs[..., 1])
+    return torch.stack([ahead, left, (ahead.pow(2) + left.pow(2)).sqrt()], dim=-1)
+
+
+def _obstacles_in_car_frame(obs: torch.Tensor, obstacles: torch.Tensor) -> torch.Tensor:
+    """``[*B, K, 3]``: each obstacle's ``(ahead, left, gap)`` in the car's frame, in the env's
+    order (``gap``: distance to its centre minus ``OBSTACLE_RADIUS``)."""
+    dx = obstacles[..., 0] - obs[..., 0].unsqueeze(-1)
+    dy = obstacles[..., 1] - obs[..., 1].unsqueeze(-1)
+    ahead, left = _in_car_frame(obs, dx, dy)
+    gap = (dx.pow(2) + dy.pow(2)).sqrt() - OBSTACLE_RADIUS
+    return torch.stack([ahead, left, gap], dim=-1)
 
 
 def racecar_safety_features(inputs) -> torch.Tensor:
@@ -177,19 +187,12 @@ def racecar_safety_features(inputs) -> torch.Tensor:
         [-1.0, 0.0, 0.7, 3.0, 0.0, 2.7, 0.5, 0.0, 0.1, 0.2]
     """
     obs = inputs["observation"]
-    x, y, cos_yaw, sin_yaw = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
-    obstacles = inputs["obstacles"]
-    dx = obstacles[..., 0] - x.unsqueeze(-1)
-    dy = obstacles[..., 1] - y.unsqueeze(-1)
-    o_ahead = cos_yaw.unsqueeze(-1) * dx + sin_yaw.unsqueeze(-1) * dy
-    o_left = -sin_yaw.unsqueeze(-1) * dx + cos_yaw.unsqueeze(-1) * dy
-    gap = (dx.pow(2) + dy.pow(2)).sqrt() - OBSTACLE_RADIUS
-    order = gap.argsort(-1).unsqueeze(-1).expand(*gap.shape, 3)
-    per_obstacle = torch.stack([o_ahead, o_left, gap], -1).gather(-2, order).flatten(-2)
-    forward = cos_yaw * obs[..., 4] + sin_yaw * obs[..., 5]
-    lateral = -sin_yaw * obs[..., 4] + cos_yaw * obs[..., 5]
+    per_obstacle = _obstacles_in_car_frame(obs, inputs["obstacles"])
+    order = per_obstacle[..., 2].argsort(-1).unsqueeze(-1).expand(per_obstacle.shape)
+    nearest_first = per_obstacle.gather(-2, order).flatten(-2)
+    forward, lateral = _in_car_frame(obs, obs[..., 4], obs[..., 5])
     motion = torch.stack([forward, lateral, obs[..., 6], obs[..., 7]], -1)
-    return torch.cat([per_obstacle, motion], -1)
+    return torch.cat([nearest_first, motion], -1)
 
 
 def racecar_choice_features(inputs) -> torch.Tensor:
@@ -218,12 +221,7 @@ def racecar_choice_features(inputs) -> torch.Tensor:
         >>> [round(v, 2) for v in f[0].tolist()]  # the goal 2 m to the left
         [0.0, 2.0, 2.0, 3.0, 0.0, 2.7, 0.5, 0.0, 0.1, 0.2]
     """
-    obs = inputs["observation"]
-    x, y, cos_yaw, sin_yaw = obs[..., 0], obs[..., 1], obs[..., 2], obs[..., 3]
-    goal = inputs["goal"]
-    dx, dy = goal[..., 0] - x, goal[..., 1] - y
-    ahead, left = cos_yaw * dx + sin_yaw * dy, -sin_yaw * dx + cos_yaw * dy
-    to_goal = torch.stack([ahead, left, (ahead.pow(2) + left.pow(2)).sqrt()], -1)
+    to_goal = _goal_in_car_frame(inputs["observation"], inputs["goal"])
     return torch.cat([to_goal, racecar_safety_features(inputs)], -1)
 
 
