@@ -420,6 +420,12 @@ def test_ablations_take_the_curriculum_task_group():
     [
         # as stored by the code before safeguard.prior_states existed (0: no prior)
         ("  prior_states: 0\n", "safeguard.prior_states=100", r"safeguard.prior_states: 0 -> 100"),
+        # before safeguard.imagined_states existed (0: real states only)
+        (
+            "  imagined_states: 0\n",
+            "safeguard.imagined_states=100",
+            r"safeguard.imagined_states: 0 -> 100",
+        ),
         # before network.safe_inputs existed (task: pi_free's inputs)
         ("  safe_inputs: task\n", None, None),
     ],

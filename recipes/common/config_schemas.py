@@ -158,6 +158,8 @@ CURRICULUM = Schema(
         "safeguard.beta": UNIT,
         "safeguard.epochs": COUNT,
         "safeguard.prior_states": integer(minimum=0),  # Step I states labelled by the expert
+        "safeguard.imagined_states": integer(minimum=0),  # pi_safe's imagined states, per round
+        "safeguard.imagined_horizon": COUNT,
         "mixture.rounds": COUNT,
         "mixture.steps_per_round": COUNT,
         "mixture.num_candidates": COUNT,
@@ -430,6 +432,8 @@ STEP_KEYS = {
 #: a run stored without one of them resumes as if it held that value
 ADDED_KEYS = {
     "safeguard.prior_states": 0,
+    "safeguard.imagined_states": 0,
+    "safeguard.imagined_horizon": 50,
     "network.safe_inputs": "task",
     "network.choice_inputs": "task",
 }

@@ -108,6 +108,8 @@ def run_dagger_rounds(
     tracked: Sequence[tuple[object, str]] = (),
     after_round: Callable[[int], dict] | None = None,
     prior: TensorDictBase | Callable[[], TensorDictBase | None] | None = None,
+    extra_labels: Callable[[int, TensorDictBase], TensorDictBase | None] | None = None,
+    extra_per_round: int = 0,
 ) -> list[dict]:
     """Runs DAgger rounds on ``env`` until ``rounds`` are done, checkpointing after each one.
 
@@ -140,6 +142,13 @@ def run_dagger_rounds(
     finds them in its checkpointed buffer. ``prior`` may also be a function returning that
     tensordict (or ``None``): it is then called only when the step starts afresh, so that a
     resumed step does not label them again.
+
+    ``extra_labels(index, labelled)``, if given, runs after round ``index`` is collected and
+    labelled, before the fit: it gets the round's labelled states and returns more of them
+    (the same entries; at most ``extra_per_round``, which sizes the buffer) or ``None``, and
+    those join the buffer with the round's own (e.g. states the learner would reach in the
+    learned model, labelled by the expert: no real steps). Their number is reported as
+    ``extra_labels``; they are in the checkpointed buffer, so a resumed step keeps them.
     """
     frames = steps_per_round * max(env.batch_size.numel(), 1)
     checkpoint = art.load_checkpoint()
@@ -151,7 +160,8 @@ def run_dagger_rounds(
         extra = 0 if prior is None else prior.numel()
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(
-            rounds * frames + extra, **({"device": env.device} if env.device else {})
+            rounds * (frames + extra_per_round) + extra,
+            **({"device": env.device} if env.device else {}),
         )
     )
     params = [p for p in loss_module.parameters() if p.requires_grad]
@@ -206,6 +216,16 @@ def run_dagger_rounds(
                     if ("next", "episode_reward") in data.keys(True):
                         report.update(round_returns(data))
                     labelled = policy.labelled(data, loss_module.in_keys)
+                    if extra_labels is not None:
+                        more = extra_labels(index, labelled)
+                        report["extra_labels"] = 0 if more is None else more.numel()
+                        if more is not None and more.numel():
+                            if more.numel() > extra_per_round:
+                                raise ValueError(
+                                    f"extra_labels returned {more.numel()} states for round "
+                                    f"{index}, more than extra_per_round={extra_per_round}."
+                                )
+                            labelled = torch.cat([labelled, more.select(*labelled.keys())])
                     report.update(
                         aggregate_and_fit(
                             buffer,

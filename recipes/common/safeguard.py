@@ -14,6 +14,7 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
 from torchrl._utils import timeit
+from torchrl.envs.utils import ExplorationType
 
 from recipes.common.checkpoint import StepArtifacts, derive_seed
 from recipes.common.evaluation import evaluate_policy, task_measures
@@ -30,11 +31,19 @@ from recipes.common.rounds import (
     make_step_logger,
     run_dagger_rounds,
 )
-from torchrl_safe.envs import make_env
+from torchrl_safe.envs import ImaginedRollout, make_env
 from torchrl_safe.imitation import BCLoss, DAggerPolicy
 from torchrl_safe.planners import OpenLoopPlanner, PredictedSafety, RandomShootingPlanner
 
-__all__ = ["SafeguardSetting", "make_expert", "num_elites", "safeguard_prior", "train_safeguard"]
+__all__ = [
+    "SafeguardSetting",
+    "imagined_labels",
+    "label_with_expert",
+    "make_expert",
+    "num_elites",
+    "safeguard_prior",
+    "train_safeguard",
+]
 
 #: the rollout entries kept for the figures (positions, context, what happened)
 ROLLOUT_KEYS = (
@@ -99,6 +108,66 @@ def make_expert(cfg: DictConfig, model_env, proposal) -> OpenLoopPlanner:
     )
 
 
+def label_with_expert(
+    expert: OpenLoopPlanner, states: TensorDictBase, state_keys, *, chunk: int = 64
+) -> TensorDictBase:
+    """``states`` (flat ``[M]``) with the action of one plan of ``expert.planner`` from each:
+    its closed-loop planning, with no open-loop queue across unrelated states."""
+    labelled = []
+    with torch.no_grad():
+        for part in states.split(chunk):  # chunk x num_candidates imagined rollouts per call
+            labelled.append(expert.planner(part.clone()).select(*state_keys, "action"))
+    return torch.cat(labelled)
+
+
+def imagined_labels(
+    cfg: DictConfig,
+    step: str,
+    model_env,
+    learner,
+    expert: OpenLoopPlanner,
+    state_keys,
+):
+    """``safeguard.imagined_states`` as a function of the round loop (``extra_labels`` of
+    :func:`~recipes.common.rounds.run_dagger_rounds`), or ``None`` when the option is 0 (the
+    thesis: the real states of the rounds only).
+
+    After round ``i`` is collected, the learner as it acted in that round is rolled
+    ``safeguard.imagined_horizon`` steps through the learned model, deterministically, from
+    ``imagined_states // imagined_horizon`` of the round's real states (drawn with a seed of
+    ``cfg.seed``, the step and the round), and every valid imagined state (up to a predicted
+    termination or a non-finite prediction) is labelled by one plan of the expert. Why:
+    pi_safe acting alone for a whole episode drifts into states that the rounds' short
+    stretches of learner control rarely reach (on Racecar, a car creeping backwards for a
+    hundred steps into an obstacle behind it; ``docs/design.md``, "Labels where pi_safe
+    goes"); the model reaches them at the cost of planner calls, with no real step.
+    """
+    count, horizon = cfg.safeguard.imagined_states, cfg.safeguard.imagined_horizon
+    if not count:
+        return None
+    # the learned model itself: the states are all that is kept, so the reward transforms over
+    # it (the field) have nothing to add
+    base = getattr(model_env, "base_env", model_env)
+    rollout = ImaginedRollout(
+        base,
+        learner,
+        horizon=horizon,
+        exploration_type=ExplorationType.DETERMINISTIC,
+    )
+    starts_per_round = max(1, count // horizon)
+
+    def extra_labels(index: int, labelled: TensorDictBase) -> TensorDictBase:
+        generator = torch.Generator().manual_seed(derive_seed(cfg.seed, step, "imagined", index))
+        rollout.generator = generator
+        pick = torch.randint(labelled.numel(), (starts_per_round,), generator=generator)
+        starts = labelled.select(*state_keys)[pick].clone()
+        out = rollout(starts)
+        states = rollout.transitions(out).get("next").select(*state_keys)
+        return label_with_expert(expert, states, state_keys)
+
+    return extra_labels
+
+
 def safeguard_prior(
     cfg: DictConfig, step: str, expert: OpenLoopPlanner, state_keys, *, chunk: int = 64
 ) -> TensorDictBase | None:
@@ -115,11 +184,7 @@ def safeguard_prior(
     if not count:
         return None
     states = step1_states(cfg, step, count, state_keys, option="safeguard.prior_states")
-    labelled = []
-    with torch.no_grad():
-        for part in states.split(chunk):  # chunk x num_candidates imagined rollouts per call
-            labelled.append(expert.planner(part.clone()).select(*state_keys, "action"))
-    prior = torch.cat(labelled)
+    prior = label_with_expert(expert, states, state_keys, chunk=chunk)
     print(f"[{step}] prior: {prior.numel()} Step I states labelled by the expert")
     return prior
 
@@ -175,6 +240,8 @@ def train_safeguard(cfg: DictConfig, art: StepArtifacts, setting: SafeguardSetti
         after_round=after_round,
         # labelled only when the step starts afresh: a resumed one has them in its buffer
         prior=lambda: safeguard_prior(cfg, art.step, expert, state_keys),
+        extra_labels=imagined_labels(cfg, art.step, model_env, pi_safe, expert, state_keys),
+        extra_per_round=cfg.safeguard.imagined_states,
         **settings,
     )
     if setting.eval_every_round:

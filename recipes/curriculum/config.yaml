@@ -63,6 +63,8 @@ safeguard:  # Step II: DAgger into pi_safe
   beta: 0.5           # probability that the expert acts in round i is beta**i
   epochs: 20
   prior_states: 0     # Step I states labelled by the expert's plan, trained on with DAgger's (0: the thesis)
+  imagined_states: 0  # per round: states of pi_safe rolled through the model, labelled by the expert (0: the thesis)
+  imagined_horizon: 50  # steps of each of those imagined rollouts
 
 mixture:  # Step III: choice imitation
   safety_weight: 1.0  # reward = task_reward + weight * potential field

@@ -33,6 +33,9 @@ CURRICULUM = [
     "safeguard.rounds=3",
     "safeguard.steps_per_round=50",
     "safeguard.epochs=1",
+    # pi_safe's imagined states, labelled by the expert each round: resumed runs label the same
+    "safeguard.imagined_states=12",
+    "safeguard.imagined_horizon=3",
     "mixture.rounds=2",
     "mixture.steps_per_round=50",
     "mixture.num_candidates=4",

@@ -133,6 +133,58 @@ def test_a_prior_given_as_a_function_is_labelled_only_when_starting_afresh(tmp_p
     assert calls == [1] and history2[1]["buffer_size"] == 64 + 2 * STEPS * 16
 
 
+def test_extra_labels_join_each_round_and_are_kept_on_resume(tmp_path):
+    from tensordict import TensorDict
+
+    art = StepArtifacts(tmp_path, "step")
+    env, counter, policy, loss = setup()
+    seen = []
+
+    def extra(index, labelled):
+        # what a model-based labeller gets: the round's labelled states, before the fit
+        seen.append((index, labelled.numel(), sorted(labelled.keys())))
+        return TensorDict(
+            {"observation": torch.full((10, 2), 5.0), "action": torch.full((10, 2), -1.0)}, [10]
+        )
+
+    kwargs = {"counter": counter, "steps_per_round": STEPS, "beta": 0.5, "batch_size": 32}
+    history = run_dagger_rounds(
+        art, env, policy, loss, rounds=2, epochs=30, extra_labels=extra, extra_per_round=10,
+        **kwargs,
+    )  # fmt: skip
+    assert seen == [(0, STEPS * 16, ["action", "observation"]), (1, STEPS * 16, seen[0][2])]
+    assert [r["extra_labels"] for r in history] == [10, 10]
+    assert [r["buffer_size"] for r in history] == [STEPS * 16 + 10, 2 * (STEPS * 16 + 10)]
+    far = TensorDict({"observation": torch.full((1, 2), 5.0)}, [1])
+    with torch.no_grad():
+        # every visited state is labelled +2 (the expert's push): only the extra labels pull
+        assert (policy.learner(far)["action"] < 0).all()
+    # resumed with one more round: the first two rounds' extra labels are in the checkpoint
+    env2, counter2, policy2, loss2 = setup(seed=1)
+    kwargs["counter"] = counter2
+    history2 = run_dagger_rounds(
+        art, env2, policy2, loss2, rounds=3, epochs=2, extra_labels=extra, extra_per_round=10,
+        **kwargs,
+    )  # fmt: skip
+    assert [i for i, *_ in seen] == [0, 1, 2]
+    assert history2[2]["buffer_size"] == 3 * (STEPS * 16 + 10)
+
+
+def test_more_extra_labels_than_announced_are_refused(tmp_path):
+    from tensordict import TensorDict
+
+    env, counter, policy, loss = setup()
+
+    def extra(index, labelled):
+        return TensorDict({"observation": torch.zeros(11, 2), "action": torch.zeros(11, 2)}, [11])
+
+    with pytest.raises(ValueError, match="more than extra_per_round=10"):
+        run_dagger_rounds(
+            StepArtifacts(tmp_path, "step"), env, policy, loss, counter=counter, rounds=1,
+            steps_per_round=STEPS, beta=0.5, epochs=1, extra_labels=extra, extra_per_round=10,
+        )  # fmt: skip
+
+
 def test_round_returns_reads_the_finished_episodes():
     from tensordict import TensorDict
 

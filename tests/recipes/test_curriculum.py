@@ -26,6 +26,8 @@ TINY = [
     "safeguard.steps_per_round=60",
     "safeguard.epochs=2",
     "safeguard.prior_states=50",  # Step I states labelled by the expert (off by default)
+    "safeguard.imagined_states=24",  # pi_safe's imagined states labelled (off by default)
+    "safeguard.imagined_horizon=4",
     "mixture.rounds=2",
     "mixture.steps_per_round=60",
     "mixture.num_candidates=8",
@@ -70,7 +72,10 @@ def test_step2_and_step3_scripts(run_dir):
     assert s2["real_steps"] == 120
     history = json.loads((run_dir / "step2_safeguard" / "dagger_history.json").read_text())
     assert [r["round"] for r in history] == [0, 1] and "violations" in history[0]
-    assert [r["buffer_size"] for r in history] == [50 + 60, 50 + 120]
+    # each round adds its 60 real states and up to 6 x 4 imagined ones of pi_safe's
+    extra = [r["extra_labels"] for r in history]
+    assert all(0 < e <= 24 for e in extra), extra
+    assert [r["buffer_size"] for r in history] == [50 + 60 + extra[0], 50 + 120 + sum(extra)]
     # the true task return of each round's finished episodes (Figure 4.7), and how many
     assert all(r["episodes"] >= 0 and "episode_return" in r for r in history)
     out = run("step3_mixture.py", run_dir)
