@@ -160,6 +160,7 @@ CURRICULUM = Schema(
         "safeguard.prior_states": integer(minimum=0),  # Step I states labelled by the expert
         "safeguard.imagined_states": integer(minimum=0),  # pi_safe's imagined states, per round
         "safeguard.imagined_horizon": COUNT,
+        "safeguard.imagined_starts": one_of("round", "step1", "mixed"),
         "mixture.rounds": COUNT,
         "mixture.steps_per_round": COUNT,
         "mixture.num_candidates": COUNT,
@@ -434,6 +435,7 @@ ADDED_KEYS = {
     "safeguard.prior_states": 0,
     "safeguard.imagined_states": 0,
     "safeguard.imagined_horizon": 50,
+    "safeguard.imagined_starts": "round",
     "network.safe_inputs": "task",
     "network.choice_inputs": "task",
 }

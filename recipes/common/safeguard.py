@@ -134,13 +134,17 @@ def imagined_labels(
 
     After round ``i`` is collected, the learner as it acted in that round is rolled
     ``safeguard.imagined_horizon`` steps through the learned model, deterministically, from
-    ``imagined_states // imagined_horizon`` of the round's real states (drawn with a seed of
-    ``cfg.seed``, the step and the round), and every valid imagined state (up to a predicted
-    termination or a non-finite prediction) is labelled by one plan of the expert. Why:
-    pi_safe acting alone for a whole episode drifts into states that the rounds' short
-    stretches of learner control rarely reach (on Racecar, a car creeping backwards for a
-    hundred steps into an obstacle behind it; ``docs/design.md``, "Labels where pi_safe
-    goes"); the model reaches them at the cost of planner calls, with no real step.
+    ``imagined_states // imagined_horizon`` start states, and every valid imagined state (up
+    to a predicted termination or a non-finite prediction) is labelled by one plan of the
+    expert. ``safeguard.imagined_starts`` says where the starts come from: ``round`` (the
+    round's real states), ``step1`` (Step I's stored states: every kind of episode start,
+    and pi_free driving fast at obstacles, where the mixture hands over to pi_safe) or
+    ``mixed`` (half each); they are drawn with a seed of ``cfg.seed``, the step and the
+    round. Why: pi_safe acting alone for a whole episode, or taking over from pi_free, goes
+    where the rounds' short stretches of learner control rarely do (on Racecar, a car creeping
+    backwards for a hundred steps into an obstacle behind it; ``docs/design.md``, "Labels
+    where pi_safe goes"); the model reaches those states at the cost of planner calls, with
+    no real step.
     """
     count, horizon = cfg.safeguard.imagined_states, cfg.safeguard.imagined_horizon
     if not count:
@@ -155,12 +159,33 @@ def imagined_labels(
         exploration_type=ExplorationType.DETERMINISTIC,
     )
     starts_per_round = max(1, count // horizon)
+    where = cfg.safeguard.imagined_starts
+    from_step1 = {"round": 0, "step1": starts_per_round, "mixed": starts_per_round // 2}[where]
+    pool = None
+    if from_step1:
+        # drawn once, without replacement, the same for a resumed step; a slice per round
+        pool = step1_states(
+            cfg,
+            f"{step}/imagined",
+            cfg.safeguard.rounds * from_step1,
+            state_keys,
+            option="safeguard.imagined_starts",
+        )
 
     def extra_labels(index: int, labelled: TensorDictBase) -> TensorDictBase:
         generator = torch.Generator().manual_seed(derive_seed(cfg.seed, step, "imagined", index))
         rollout.generator = generator
-        pick = torch.randint(labelled.numel(), (starts_per_round,), generator=generator)
-        starts = labelled.select(*state_keys)[pick].clone()
+        parts = []
+        if from_step1 < starts_per_round:
+            pick = torch.randint(
+                labelled.numel(), (starts_per_round - from_step1,), generator=generator
+            )
+            parts.append(labelled.select(*state_keys)[pick])
+        if from_step1:
+            # a run with more rounds than the pool was drawn for wraps around it
+            offset = (index * from_step1) % pool.numel()
+            parts.append(pool[offset : offset + from_step1])
+        starts = torch.cat(parts).clone()
         out = rollout(starts)
         states = rollout.transitions(out).get("next").select(*state_keys)
         return label_with_expert(expert, states, state_keys)

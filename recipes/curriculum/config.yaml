@@ -65,6 +65,7 @@ safeguard:  # Step II: DAgger into pi_safe
   prior_states: 0     # Step I states labelled by the expert's plan, trained on with DAgger's (0: the thesis)
   imagined_states: 0  # per round: states of pi_safe rolled through the model, labelled by the expert (0: the thesis)
   imagined_horizon: 50  # steps of each of those imagined rollouts
+  imagined_starts: round  # they start from: round (its real states) | step1 (Step I's states) | mixed (half each)
 
 mixture:  # Step III: choice imitation
   safety_weight: 1.0  # reward = task_reward + weight * potential field

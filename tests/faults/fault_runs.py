@@ -36,6 +36,7 @@ CURRICULUM = [
     # pi_safe's imagined states, labelled by the expert each round: resumed runs label the same
     "safeguard.imagined_states=12",
     "safeguard.imagined_horizon=3",
+    "safeguard.imagined_starts=mixed",
     "mixture.rounds=2",
     "mixture.steps_per_round=50",
     "mixture.num_candidates=4",

@@ -28,6 +28,7 @@ TINY = [
     "safeguard.prior_states=50",  # Step I states labelled by the expert (off by default)
     "safeguard.imagined_states=24",  # pi_safe's imagined states labelled (off by default)
     "safeguard.imagined_horizon=4",
+    "safeguard.imagined_starts=mixed",  # from the round's states and from Step I's
     "mixture.rounds=2",
     "mixture.steps_per_round=60",
     "mixture.num_candidates=8",
