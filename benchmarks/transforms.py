@@ -3,7 +3,10 @@
 Part 1 times ``env.rollout`` (random actions, auto-reset at the time limit) of the bare
 ``make_env("reacher")`` and of the same env with each transform alone and with all three
 (with their default entries; "lean": without the field's ``task_reward`` and
-``safety_reward``, "leaner": also without ``episode_violations``, the keyword-only opt-outs),
+``safety_reward``, "leaner": also without ``episode_violations``, "minimal": also without
+``total_violations``, the keyword-only opt-outs),
+and with a stand-in that writes six constant entries (as many as the three add) and computes
+nothing: the share of the overhead that is TorchRL carrying the entries,
 all built once and measured in one run, interleaved over repetitions; the table gives the
 median steps/s, the ratio to the bare env and the overhead per step, by wall clock and by
 process CPU time (the steadier of the two where other jobs share the cores).
@@ -25,10 +28,50 @@ import time
 
 import torch
 from tensordict import TensorDict
-from torchrl.envs import StepCounter
+from torchrl.data import Unbounded
+from torchrl.envs import StepCounter, Transform
 
 from torchrl_safe.envs import make_constraint, make_env
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
+
+
+class ConstantEntries(Transform):
+    """A stand-in that writes fresh constant tensors under ``keys`` on every step and reset,
+    as observations, and computes nothing: what TorchRL's carrying of that many entries costs
+    by itself (set in ``"next"``, copied to the root by ``step_mdp``, stacked by the rollout).
+    """
+
+    def __init__(self, entries: dict[str, torch.dtype]):
+        super().__init__(in_keys=[], out_keys=list(entries))
+        self.entries = entries
+
+    def _write(self, td):
+        for key, dtype in self.entries.items():
+            td.set(key, torch.zeros((), dtype=dtype))
+        return td
+
+    def _step(self, tensordict, next_tensordict):
+        return self._write(next_tensordict)
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._write(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec):
+        for key, dtype in self.entries.items():
+            observation_spec[key] = Unbounded(shape=(), dtype=dtype)
+        return observation_spec
+
+
+#: the entries the three transforms add by default: constraint_distance, the field's task_reward
+#: and safety_reward, the counter's violation, episode_violations and total_violations
+DEFAULT_ENTRIES = {
+    "c_distance": torch.float32,
+    "c_task_reward": torch.float32,
+    "c_safety_reward": torch.float32,
+    "c_violation": torch.bool,
+    "c_episode_violations": torch.int64,
+    "c_total_violations": torch.int64,
+}
 
 
 def make_transforms(which: str, constraint):
@@ -62,6 +105,17 @@ def make_transforms(which: str, constraint):
             ),
             ViolationCounter(episode_violations_key=None),
         ],
+        # every optional entry off: the distance, the shaped reward and the violation flag
+        # only (the total stays in the counter's buffer)
+        "all three, minimal": [
+            distance,
+            PotentialFieldReward(
+                coef=0.01, mode="add", weight=1.0, task_reward_key=None, safety_reward_key=None
+            ),
+            ViolationCounter(episode_violations_key=None, total_violations_key=None),
+        ],
+        # the floor: the same number of entries as "all three", written as constants
+        "6 constant entries": [ConstantEntries(DEFAULT_ENTRIES)],
     }[which]
 
 
@@ -75,6 +129,8 @@ CONFIGS = [
     "TorchRL StepCounter",
     "all three, lean",
     "all three, leaner",
+    "all three, minimal",
+    "6 constant entries",
 ]
 
 

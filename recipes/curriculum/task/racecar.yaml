@@ -26,6 +26,10 @@ planner:
 safeguard:
   rounds: 4
   steps_per_round: 1000
+  # after each round, 2,000 states that pi_safe reaches in the learned model (40 rollouts of
+  # 50 steps from the round's states) are labelled by the expert too: acting alone for a whole
+  # episode it drifted where the rounds never let it (docs/design.md, "Labels where pi_safe goes")
+  imagined_states: 2000
 
 mixture:
   rounds: 4
