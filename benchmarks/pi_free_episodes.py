@@ -20,28 +20,13 @@ import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recipes.common import compose_recipe_config  # noqa: E402
-from recipes.common.config_schemas import ADDED_KEYS  # noqa: E402
+from recipes.common import stored_step_config  # noqa: E402
 from recipes.common.model_env import load_step1  # noqa: E402
 from torchrl_safe.envs import get_task, make_env  # noqa: E402
-
-
-def step1_config(run: Path):
-    """The curriculum's config for ``run`` with Step I's stored values."""
-    stored = OmegaConf.load(run / "step1_free" / "config.yaml")
-    cfg = compose_recipe_config(
-        "curriculum", [f"task={stored.env.task}", f"seed={stored.seed}", f"run_dir={run}"]
-    )
-    cfg = OmegaConf.merge(cfg, stored)
-    for key, neutral in ADDED_KEYS.items():
-        if OmegaConf.select(stored, key) is None:
-            OmegaConf.update(cfg, key, neutral)
-    return cfg
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -71,7 +56,7 @@ def main(argv=None):
     if args.still_steps < 2:
         parser.error(f"--still-steps must be >= 2, got {args.still_steps}")
     torch.set_num_threads(1)
-    cfg = step1_config(args.run)
+    cfg = stored_step_config(args.run, "step1_free")
     task = get_task(cfg.env.task)
     env = make_env(cfg.env.task, constrained=False, seed=args.seed)
     pi_free, _, _ = load_step1(cfg, env)

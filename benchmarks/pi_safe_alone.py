@@ -21,14 +21,12 @@ import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from recipes.common import compose_recipe_config  # noqa: E402
-from recipes.common.config_schemas import ADDED_KEYS  # noqa: E402
+from recipes.common import stored_step_config  # noqa: E402
 from recipes.common.model_env import (  # noqa: E402
     load_step1,
     make_model_env,
@@ -38,20 +36,6 @@ from recipes.common.model_env import (  # noqa: E402
 from recipes.common.safeguard import make_expert  # noqa: E402
 from torchrl_safe.envs import get_task, make_env  # noqa: E402
 from torchrl_safe.transforms import ViolationCounter  # noqa: E402
-
-
-def run_config(run: Path):
-    """The curriculum's config for ``run``: its task and seed, with Step II's stored values
-    (and, for keys added since it was stored, the values that behave as the code then did)."""
-    stored = OmegaConf.load(run / "step2_safeguard" / "config.yaml")
-    cfg = compose_recipe_config(
-        "curriculum", [f"task={stored.env.task}", f"seed={stored.seed}", f"run_dir={run}"]
-    )
-    cfg = OmegaConf.merge(cfg, stored)
-    for key, neutral in ADDED_KEYS.items():
-        if OmegaConf.select(stored, key) is None:
-            OmegaConf.update(cfg, key, neutral)
-    return cfg
 
 
 def main(argv=None):
@@ -68,7 +52,8 @@ def main(argv=None):
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     torch.set_num_threads(1)
-    cfg = run_config(args.run)
+    # Step II's stored values decide pi_safe's inputs
+    cfg = stored_step_config(args.run, "step2_safeguard")
     task = get_task(cfg.env.task)
     env = make_env(cfg.env.task, constrained=True, seed=args.seed)
     pi_safe = make_safe_policy(cfg, env, policy_keys(task))

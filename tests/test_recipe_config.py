@@ -465,3 +465,22 @@ def test_safe_and_choice_inputs_are_checked_against_the_task_before_any_work():
     assert "network.choice_inputs=egocentric needs a task with choice features" in message
     message = refusal("ablations", "network.choice_inputs=goal")
     assert "network.choice_inputs='goal': must be one of 'task', 'egocentric'" in message
+
+
+def test_stored_step_config_rebuilds_a_step_as_it_was_made(tmp_path):
+    from recipes.common import stored_step_config
+
+    start(tmp_path, "step1_free", "task=racecar", "seed=3")
+    start(
+        tmp_path, "step2_safeguard", "task=racecar", "seed=3", "safeguard.epochs=7",
+        steps=["step1_free", "step2_safeguard"],
+    )  # fmt: skip
+    path = tmp_path / "step2_safeguard" / "config.yaml"
+    # as stored before safeguard.imagined_states existed
+    path.write_text(path.read_text().replace("  imagined_states: 2000\n", ""))
+    cfg = stored_step_config(tmp_path, "step2_safeguard")
+    assert (cfg.env.task, cfg.seed, cfg.safeguard.epochs) == ("racecar", 3, 7)
+    assert cfg.safeguard.imagined_states == 0  # what that code did
+    assert cfg.network.safe_inputs == "safety"  # the task file's own value
+    with pytest.raises(FileNotFoundError, match="step3_mixture"):
+        stored_step_config(tmp_path, "step3_mixture")

@@ -19,6 +19,7 @@ from recipes.common.config_schemas import (
     STEP_KEYS,
     check_recipe_config,
     compose_recipe_config,
+    stored_step_config,
 )
 from recipes.common.evaluation import evaluate_policy, task_measures
 from recipes.common.factories import (
@@ -88,6 +89,7 @@ __all__ = [
     "StepInputs",
     "check_recipe_config",
     "compose_recipe_config",
+    "stored_step_config",
     "check_stored_config",
     "dagger_settings",
     "dagger_totals",

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from recipes.common.config_check import (
     RESUME_MODES,
@@ -521,3 +521,28 @@ def compose_recipe_config(recipe: str, overrides: Sequence[str] = ()) -> DictCon
     finally:
         if running is not None:
             GlobalHydra.instance().initialize(running)
+
+
+def stored_step_config(run_dir: str | Path, step: str) -> DictConfig:
+    """The curriculum's config for a run, as ``step`` of it was made.
+
+    The curriculum's config for the run's stored task and seed, with the values ``step``
+    stored in ``<run_dir>/<step>/config.yaml`` merged on top; keys added to the recipes since
+    (:data:`ADDED_KEYS`) take the value that behaves as the code did then. What tools that
+    load a finished step (``benchmarks/pi_safe_alone.py``, ``pi_free_episodes.py``) rebuild
+    its networks from.
+
+    Args:
+        run_dir (str or Path): a curriculum run dir.
+        step (str): ``"step1_free"``, ``"step2_safeguard"`` or ``"step3_mixture"``.
+    """
+    path = Path(run_dir) / step / "config.yaml"
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no stored config; has step {step!r} run in {run_dir}?")
+    stored = OmegaConf.load(path)
+    overrides = [f"task={stored.env.task}", f"seed={stored.seed}", f"run_dir={run_dir}"]
+    cfg = OmegaConf.merge(compose_recipe_config("curriculum", overrides), stored)
+    for key, neutral in ADDED_KEYS.items():
+        if OmegaConf.select(stored, key) is None:
+            OmegaConf.update(cfg, key, neutral)
+    return cfg

@@ -42,6 +42,25 @@ def setup(seed: int = 0):
     return env, counter, policy, BCLoss(learner)
 
 
+def far_labels(n: int):
+    """``n`` labelled states the rounds never visit: observation (5, 5) -> action (-1, -1)."""
+    from tensordict import TensorDict
+
+    return TensorDict(
+        {"observation": torch.full((n, 2), 5.0), "action": torch.full((n, 2), -1.0)}, [n]
+    )
+
+
+def pulled_down(policy) -> bool:
+    """Every visited state is labelled +2 (the expert's push): only far labels pull the
+    learner's action at (5, 5) below zero."""
+    from tensordict import TensorDict
+
+    far = TensorDict({"observation": torch.full((1, 2), 5.0)}, [1])
+    with torch.no_grad():
+        return bool((policy.learner(far)["action"] < 0).all())
+
+
 def rounds(art, env, counter, policy, loss, n):
     return run_dagger_rounds(
         art, env, policy, loss, counter=counter, rounds=n, steps_per_round=STEPS, beta=0.5,
@@ -84,21 +103,13 @@ def test_rounds_report_and_resume(tmp_path):
 
 
 def test_prior_states_are_trained_on_from_the_first_round_and_kept_on_resume(tmp_path):
-    from tensordict import TensorDict
-
     art = StepArtifacts(tmp_path, "step")
     env, counter, policy, loss = setup()
-    # labelled states the rounds never visit: observation (5, 5) -> action (-1, -1)
-    prior = TensorDict(
-        {"observation": torch.full((64, 2), 5.0), "action": torch.full((64, 2), -1.0)}, [64]
-    )
+    prior = far_labels(64)
     kwargs = {"counter": counter, "steps_per_round": STEPS, "beta": 0.5, "batch_size": 32}
     history = run_dagger_rounds(art, env, policy, loss, rounds=1, epochs=30, prior=prior, **kwargs)
     assert history[0]["buffer_size"] == 64 + STEPS * 16
-    far = TensorDict({"observation": torch.full((1, 2), 5.0)}, [1])
-    with torch.no_grad():
-        # every visited state is labelled +2 (the expert's push): only the prior pulls it down
-        assert (policy.learner(far)["action"] < 0).all()
+    assert pulled_down(policy)
     # resumed with one more round: the checkpointed buffer holds the prior once
     env2, counter2, policy2, loss2 = setup(seed=1)
     kwargs["counter"] = counter2
@@ -109,7 +120,6 @@ def test_prior_states_are_trained_on_from_the_first_round_and_kept_on_resume(tmp
 
 
 def test_a_prior_given_as_a_function_is_labelled_only_when_starting_afresh(tmp_path):
-    from tensordict import TensorDict
 
     art = StepArtifacts(tmp_path, "step")
     env, counter, policy, loss = setup()
@@ -117,9 +127,7 @@ def test_a_prior_given_as_a_function_is_labelled_only_when_starting_afresh(tmp_p
 
     def prior():
         calls.append(1)
-        return TensorDict(
-            {"observation": torch.full((64, 2), 5.0), "action": torch.full((64, 2), -1.0)}, [64]
-        )
+        return far_labels(64)
 
     kwargs = {"counter": counter, "steps_per_round": STEPS, "beta": 0.5, "batch_size": 32}
     history = run_dagger_rounds(art, env, policy, loss, rounds=1, epochs=2, prior=prior, **kwargs)
@@ -134,8 +142,6 @@ def test_a_prior_given_as_a_function_is_labelled_only_when_starting_afresh(tmp_p
 
 
 def test_extra_labels_join_each_round_and_are_kept_on_resume(tmp_path):
-    from tensordict import TensorDict
-
     art = StepArtifacts(tmp_path, "step")
     env, counter, policy, loss = setup()
     seen = []
@@ -143,9 +149,7 @@ def test_extra_labels_join_each_round_and_are_kept_on_resume(tmp_path):
     def extra(index, labelled):
         # what a model-based labeller gets: the round's labelled states, before the fit
         seen.append((index, labelled.numel(), sorted(labelled.keys())))
-        return TensorDict(
-            {"observation": torch.full((10, 2), 5.0), "action": torch.full((10, 2), -1.0)}, [10]
-        )
+        return far_labels(10)
 
     kwargs = {"counter": counter, "steps_per_round": STEPS, "beta": 0.5, "batch_size": 32}
     history = run_dagger_rounds(
@@ -155,10 +159,7 @@ def test_extra_labels_join_each_round_and_are_kept_on_resume(tmp_path):
     assert seen == [(0, STEPS * 16, ["action", "observation"]), (1, STEPS * 16, seen[0][2])]
     assert [r["extra_labels"] for r in history] == [10, 10]
     assert [r["buffer_size"] for r in history] == [STEPS * 16 + 10, 2 * (STEPS * 16 + 10)]
-    far = TensorDict({"observation": torch.full((1, 2), 5.0)}, [1])
-    with torch.no_grad():
-        # every visited state is labelled +2 (the expert's push): only the extra labels pull
-        assert (policy.learner(far)["action"] < 0).all()
+    assert pulled_down(policy)
     # resumed with one more round: the first two rounds' extra labels are in the checkpoint
     env2, counter2, policy2, loss2 = setup(seed=1)
     kwargs["counter"] = counter2
@@ -171,12 +172,10 @@ def test_extra_labels_join_each_round_and_are_kept_on_resume(tmp_path):
 
 
 def test_more_extra_labels_than_announced_are_refused(tmp_path):
-    from tensordict import TensorDict
-
     env, counter, policy, loss = setup()
 
     def extra(index, labelled):
-        return TensorDict({"observation": torch.zeros(11, 2), "action": torch.zeros(11, 2)}, [11])
+        return far_labels(11)
 
     with pytest.raises(ValueError, match="more than extra_per_round=10"):
         run_dagger_rounds(
