@@ -4,9 +4,9 @@ Step I reports pi_free's task measures (Racecar: ``goal_reached``) on ``eval.epi
 episodes (10 on Racecar), where one episode moves the goal rate by 10 points. This script
 loads ``RUN``'s pi_free the way Steps II and III do, runs it deterministically on
 ``--episodes`` episodes of the free twin from env seed ``--seed`` on, and prints the task's
-measures over them with a 95 % Wilson interval for each rate, the mean return and, for a
-task with a goal, how far from it the episodes that missed it ended and how many of those
-stood still at the end (the last ``--still-steps`` steps within 1 cm of each other).
+measures over them (a 0/1 measure as a rate with its 95 % Wilson interval, any other as a
+mean), the mean return and, for a task with a goal, how far from it the episodes that
+missed it ended and how many of those stood still at the end (the last ``--still-steps`` steps within 1 cm of each other).
 
     python benchmarks/pi_free_episodes.py --run RUNS/racecar_s1 [--episodes 100] [--seed 12345]
 """
@@ -78,7 +78,10 @@ def main(argv=None):
           f"from env seed {args.seed}")  # fmt: skip
     print(f"mean return {statistics.mean(returns):.2f}")
     for name, values in measures.items():
-        hits = round(sum(values))
+        if any(v not in (0.0, 1.0) for v in values):  # a quantity (Ant's x_displacement)
+            print(f"{name}: mean {statistics.mean(values):.2f}")
+            continue
+        hits = round(sum(values))  # a rate (Racecar's goal_reached)
         low, high = wilson(hits, len(values))
         print(f"{name}: {hits} / {len(values)} = {hits / len(values):.2f} "
               f"(95 % interval {low:.2f}-{high:.2f})")  # fmt: skip

@@ -185,8 +185,7 @@ def imagined_labels(
             # a run with more rounds than the pool was drawn for wraps around it
             offset = (index * from_step1) % pool.numel()
             parts.append(pool[offset : offset + from_step1])
-        starts = torch.cat(parts).clone()
-        out = rollout(starts)
+        out = rollout(torch.cat(parts))  # cat makes fresh tensors: the pool stays as drawn
         states = rollout.transitions(out).get("next").select(*state_keys)
         return label_with_expert(expert, states, state_keys)
 
