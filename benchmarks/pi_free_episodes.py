@@ -6,7 +6,8 @@ loads ``RUN``'s pi_free the way Steps II and III do, runs it deterministically o
 ``--episodes`` episodes of the free twin from env seed ``--seed`` on, and prints the task's
 measures over them (a 0/1 measure as a rate with its 95 % Wilson interval, any other as a
 mean), the mean return and, for a task with a goal, how far from it the episodes that
-missed it ended and how many of those stood still at the end (the last ``--still-steps`` steps within 1 cm of each other).
+missed it ended and how many of those stood still at the end (the last ``--still-steps``
+steps within 1 cm of each other).
 
     python benchmarks/pi_free_episodes.py --run RUNS/racecar_s1 [--episodes 100] [--seed 12345]
 """
