@@ -106,6 +106,12 @@ def _feature_inputs_rule(option: str) -> CrossRule:
     )
 
 
+#: the tasks whose goal hindsight relabelling can replace (``TaskSpec.goal_key``)
+_GOAL_TASKS = sorted(
+    t for t, spec in TASKS.items() if spec.goal_key is not None and spec.achieved_goal is not None
+)
+
+
 # -- the curriculum --------------------------------------------------------------------------
 CURRICULUM = Schema(
     {
@@ -117,6 +123,8 @@ CURRICULUM = Schema(
         "collector.num_workers": COUNT,  # Step I's collector processes (1: this one)
         "replay_buffer.size": COUNT,
         "replay_buffer.batch_size": COUNT,
+        # share of each SAC batch relabelled with a goal reached later (HER; 0: none)
+        "replay_buffer.hindsight_ratio": real(0, 1),
         "optim.utd_ratio": POSITIVE,
         "optim.gamma": UNIT,
         "optim.lr": POSITIVE,
@@ -186,6 +194,21 @@ CURRICULUM = Schema(
             ("collector.frames_per_batch", "collector.num_workers"),
             lambda frames, workers: frames % workers == 0,
             "frames_per_batch must be a multiple of num_workers (equal shares per worker)",
+        ),
+        # hindsight goals come from the task's goal entry
+        CrossRule(
+            ("env.task", "replay_buffer.hindsight_ratio"),
+            lambda task, ratio: ratio == 0 or task in _GOAL_TASKS,
+            f"replay_buffer.hindsight_ratio > 0 needs a task with a goal "
+            f"({', '.join(_GOAL_TASKS)}); use replay_buffer.hindsight_ratio=0",
+        ),
+        # HER finds an episode's later goals by position in the storage: one worker's steps
+        # are stored in order, several workers' are interleaved per batch
+        CrossRule(
+            ("collector.num_workers", "replay_buffer.hindsight_ratio"),
+            lambda workers, ratio: ratio == 0 or workers == 1,
+            "replay_buffer.hindsight_ratio > 0 needs collector.num_workers=1 (one worker's "
+            "episodes lie in order in the storage)",
         ),
         # Step I trains int(frames_per_batch * utd_ratio) times per batch: at least once
         CrossRule(
@@ -432,6 +455,7 @@ STEP_KEYS = {
 #: keys added after runs were made, with the value that behaves as the code did before them:
 #: a run stored without one of them resumes as if it held that value
 ADDED_KEYS = {
+    "replay_buffer.hindsight_ratio": 0.0,
     "safeguard.prior_states": 0,
     "safeguard.imagined_states": 0,
     "safeguard.imagined_horizon": 50,

@@ -23,6 +23,7 @@ collector:  # Step I: SAC on the constraint-free twin
 replay_buffer:
   size: ${collector.total_frames}  # every transition of Step I is kept for the model
   batch_size: 256
+  hindsight_ratio: 0.0  # share of each SAC batch relabelled with a goal reached later (HER; goal tasks)
 
 optim:
   utd_ratio: 0.5

@@ -47,6 +47,11 @@ from recipes.common import (
 )
 from recipes.common.config_schemas import check_recipe_config
 from recipes.common.factories import make_collector, reseed_collector, sac_update
+from recipes.common.hindsight import (
+    add_achieved_goals,
+    make_hindsight_replay_buffer,
+    rescore_terminations,
+)
 from torchrl_safe.diagnostics import plot_dynamics_history
 from torchrl_safe.envs import get_task, make_env
 from torchrl_safe.models import DynamicsTrainer, train_val_gap
@@ -77,7 +82,18 @@ def run(cfg: DictConfig) -> dict:
         actor, qvalue, cfg.optim.gamma, cfg.optim.target_update_polyak, cfg.optim.alpha_init
     )
     optimizer = make_sac_optimizer(loss, cfg.optim.lr)
-    replay_buffer = make_replay_buffer(cfg.replay_buffer.size, cfg.replay_buffer.batch_size)
+    # on a goal task, a share of every SAC batch can take a goal the episode reached later
+    # (recipes/common/hindsight.py); the storage keeps the transitions as collected
+    hindsight = cfg.replay_buffer.hindsight_ratio > 0
+    if hindsight:
+        replay_buffer = make_hindsight_replay_buffer(
+            cfg.replay_buffer.size,
+            cfg.replay_buffer.batch_size,
+            task,
+            cfg.replay_buffer.hindsight_ratio,
+        )
+    else:
+        replay_buffer = make_replay_buffer(cfg.replay_buffer.size, cfg.replay_buffer.batch_size)
     logger = make_step_logger(cfg, STEP)
 
     collected, batches, curve = 0, 0, []  # curve: (real steps, mean episode return)
@@ -116,6 +132,8 @@ def run(cfg: DictConfig) -> dict:
             boundary = ends_episodes(data)
             # the collector's trajectory ids restart with a resumed collector: not stored
             data = data.reshape(-1).exclude("collector")
+            if hindsight:
+                add_achieved_goals(data, task)
             replay_buffer.extend(data)
         collected += data.numel()
         batches += 1
@@ -126,6 +144,8 @@ def run(cfg: DictConfig) -> dict:
             with timeit("train"):
                 for _ in range(updates_per_batch):
                     batch = replay_buffer.sample()
+                    if hindsight:  # a relabelled step that reaches its new goal ends there
+                        rescore_terminations(batch, task)
                     loss_td = sac_update(loss, optimizer, target_updater, batch)
             collector.update_policy_weights_()
             metrics.update(

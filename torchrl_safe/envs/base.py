@@ -51,6 +51,13 @@ class TaskSpec:
         choice_features: the inputs of the mixture's choice module, read without the raw
             entries (e.g. the goal and the obstacles in the car's frame and its motion);
             ``None``: the choice reads what pi_free reads.
+        goal_key: the context entry holding a goal the reward is computed against
+            (``"goal"`` on Racecar); ``None``: the task has no goal. With
+            ``achieved_goal`` it lets hindsight relabelling (TorchRL's ``HERReplayBuffer``)
+            put another goal into a stored transition: ``reward_fn`` and
+            ``termination_fn`` then score it for that goal.
+        achieved_goal: the goal an observation achieves, a function of ``[*B, obs]``
+            returning what ``goal_key`` holds (``[*B, 2]``: the car's position on Racecar).
     """
 
     name: str
@@ -66,6 +73,8 @@ class TaskSpec:
     policy_features: Callable[[Any], torch.Tensor] | None = None
     safety_features: Callable[[Any], torch.Tensor] | None = None
     choice_features: Callable[[Any], torch.Tensor] | None = None
+    goal_key: str | None = None
+    achieved_goal: Callable[[torch.Tensor], torch.Tensor] | None = None
 
 
 def check_action(action, space) -> np.ndarray:

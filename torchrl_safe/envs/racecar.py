@@ -18,6 +18,7 @@ from torchrl_safe.registration import GYM_TASKS
 
 __all__ = [
     "racecar_constraint",
+    "racecar_position",
     "racecar_reward",
     "racecar_termination",
     "racecar_episode_metrics",
@@ -67,6 +68,16 @@ TURN_RADIUS = 0.75
 def racecar_constraint(obstacle_radius: float = OBSTACLE_RADIUS) -> CircleObstacles:
     """The car's position (observation[0:2]) must stay out of every disc of ``obstacles``."""
     return CircleObstacles(obstacle_radius, centers_key="obstacles", position_indices=POSITION)
+
+
+def racecar_position(observation: torch.Tensor) -> torch.Tensor:
+    """``[*B, 2]``: the car's position, the goal an observation achieves (hindsight relabelling).
+
+    Examples:
+        >>> racecar_position(torch.tensor([[0.5, -1.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])).tolist()
+        [[0.5, -1.0]]
+    """
+    return observation[..., list(POSITION)]
 
 
 def _goal_distance(observation: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -280,6 +291,8 @@ RACECAR = register_task(
     policy_features=racecar_features,
     safety_features=racecar_safety_features,
     choice_features=racecar_choice_features,
+    goal_key="goal",
+    achieved_goal=racecar_position,
 )
 
 
