@@ -4,7 +4,8 @@ Part 1 times ``env.rollout`` (random actions, auto-reset at the time limit) of t
 ``make_env("reacher")`` and of the same env with each transform alone and with all three
 (with their default entries; "lean": without the field's ``task_reward`` and
 ``safety_reward``, "leaner": also without ``episode_violations``, "minimal": also without
-``total_violations``, the keyword-only opt-outs),
+``total_violations``, the keyword-only opt-outs; "reward spec": the field's two entries
+in the reward spec, which ``step_mdp`` does not carry to the next root),
 and with a stand-in that writes six constant entries (as many as the three add) and computes
 nothing: the share of the overhead that is TorchRL carrying the entries,
 all built once and measured in one run, interleaved over repetitions; the table gives the
@@ -114,6 +115,13 @@ def make_transforms(which: str, constraint):
             ),
             ViolationCounter(episode_violations_key=None, total_violations_key=None),
         ],
+        # the same entries as "all three", the field's two in the reward spec: rewards are
+        # not copied to the next root by step_mdp (TorchRL's RewardSum-style placement)
+        "all three, reward spec": [
+            distance,
+            PotentialFieldReward(coef=0.01, mode="add", weight=1.0, reward_spec=True),
+            counter,
+        ],
         # the floor: the same number of entries as "all three", written as constants
         "6 constant entries": [ConstantEntries(DEFAULT_ENTRIES)],
     }[which]
@@ -130,6 +138,7 @@ CONFIGS = [
     "all three, lean",
     "all three, leaner",
     "all three, minimal",
+    "all three, reward spec",
     "6 constant entries",
 ]
 

@@ -196,7 +196,12 @@ def test_a_step_stores_only_the_sections_its_results_depend_on(tmp_path):
     assert set(conf.keys()) == {
         "seed", "env", "collector", "replay_buffer", "optim", "network", "dynamics", "eval"
     }  # fmt: skip
-    assert set(conf.network.keys()) == {"hidden_sizes", "activation", "task_features"}
+    assert set(conf.network.keys()) == {
+        "hidden_sizes",
+        "activation",
+        "task_features",
+        "free_inputs",
+    }
     assert set(conf.eval.keys()) == {"episodes"}  # eval.checkpoint_every is not a result
     assert sorted(p.name for p in (tmp_path / "step1_free").iterdir()) == [
         "checkpoint.pt",

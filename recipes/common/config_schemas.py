@@ -133,6 +133,8 @@ CURRICULUM = Schema(
         "network.hidden_sizes": SIZES,
         "network.activation": one_of(*sorted(ACTIVATIONS)),
         "network.task_features": boolean(),
+        # pi_free and its critics read what the task gives (task) or its free features alone
+        "network.free_inputs": one_of("task", FEATURE_INPUTS["free_inputs"][0]),
         "network.safe_hidden_sizes": SIZES,
         # pi_safe reads what pi_free reads (task) or the task's safety features alone (safety)
         "network.safe_inputs": one_of("task", FEATURE_INPUTS["safe_inputs"][0]),
@@ -362,6 +364,7 @@ STEP1_MODELS = (
     "network.hidden_sizes",
     "network.activation",
     "network.task_features",
+    "network.free_inputs",
     "dynamics.hidden_sizes",
     "dynamics.ensemble_size",
 )
@@ -376,6 +379,7 @@ STEP_KEYS = {
         "network.hidden_sizes",
         "network.activation",
         "network.task_features",
+        "network.free_inputs",
         "dynamics",
         "eval.episodes",
     ),
@@ -460,6 +464,7 @@ ADDED_KEYS = {
     "safeguard.imagined_states": 0,
     "safeguard.imagined_horizon": 50,
     "safeguard.imagined_starts": "round",
+    "network.free_inputs": "task",
     "network.safe_inputs": "task",
     "network.choice_inputs": "task",
 }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Sequence
 
@@ -57,6 +58,7 @@ def task_features(cfg):
 #: option -> (the value that does so, the ``TaskSpec`` attribute holding those features).
 #: Their other value, ``task``, gives the network what pi_free reads.
 FEATURE_INPUTS = {
+    "free_inputs": ("egocentric", "free_features"),  # pi_free and its critics (make_sac_agent)
     "safe_inputs": ("safety", "safety_features"),  # pi_safe (model_env.make_safe_policy)
     "choice_inputs": ("egocentric", "choice_features"),  # the choice (make_choice_module)
 }
@@ -294,11 +296,28 @@ def make_sac_agent(
     in_keys: Sequence[str] = ("observation",),
     *,
     features=None,
+    raw_inputs: bool = True,
 ):
-    """SAC's actor and Q network for ``env``, initialised on a fake tensordict."""
-    actor = make_policy_network(env, hidden_sizes, activation, in_keys, features=features)
+    """SAC's actor and Q network for ``env``, initialised on a fake tensordict.
+
+    ``raw_inputs=False``: both read ``features`` alone, the critic the action besides.
+    """
+    actor = make_policy_network(
+        env, hidden_sizes, activation, in_keys, features=features, raw_inputs=raw_inputs
+    )
+    critic_features = features
+    if not raw_inputs:
+        critic_features = functools.partial(_with_action, features)
     qvalue = ValueOperator(
-        mlp_over(env, [*in_keys, "action"], 1, hidden_sizes, activation, features=features),
+        mlp_over(
+            env,
+            [*in_keys, "action"],
+            1,
+            hidden_sizes,
+            activation,
+            features=critic_features,
+            raw_inputs=raw_inputs,
+        ),
         in_keys=[*in_keys, "action"],
     )
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
@@ -306,6 +325,11 @@ def make_sac_agent(
         actor(td)
         qvalue(td)
     return actor, qvalue
+
+
+def _with_action(features, inputs) -> torch.Tensor:
+    """A critic's derived inputs: the policy's, then the action."""
+    return torch.cat([features(inputs), inputs["action"]], -1)
 
 
 def make_sac_loss(

@@ -14,7 +14,6 @@ from recipes.common.factories import (
     make_policy_network,
     make_sac_agent,
     network_inputs,
-    task_features,
 )
 from torchrl_safe.envs import LearnedModelEnv, TaskSpec, get_task, make_constraint, make_env
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward, ViolationCounter
@@ -69,9 +68,14 @@ def load_step1(cfg, env: EnvBase):
             "(or curriculum.py) with the same run_dir first."
         )
     keys = policy_keys(get_task(cfg.env.task))
-    features = task_features(cfg)
+    features, raw_inputs = network_inputs(cfg, "free_inputs")
     actor, _ = make_sac_agent(
-        env, cfg.network.hidden_sizes, cfg.network.activation, keys, features=features
+        env,
+        cfg.network.hidden_sizes,
+        cfg.network.activation,
+        keys,
+        features=features,
+        raw_inputs=raw_inputs,
     )
     actor.load_state_dict(art.load("pi_free.pt"))
     model = make_dynamics_model(

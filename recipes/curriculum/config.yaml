@@ -36,6 +36,7 @@ network:
   hidden_sizes: [256, 256]
   activation: relu
   task_features: true  # add the task's derived inputs (Racecar: goal/obstacles in the car's frame)
+  free_inputs: task  # pi_free and its critics read: task (the raw entries + task features) | egocentric (the task's free features alone)
   safe_hidden_sizes: [128, 128]   # pi_safe (deterministic, trained by imitation)
   safe_inputs: task  # pi_safe reads: task (what pi_free reads) | safety (the task's safety features alone)
   choice_hidden_sizes: [64, 64]   # the mixture's choice module

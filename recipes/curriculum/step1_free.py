@@ -42,11 +42,15 @@ from recipes.common import (
     make_sac_optimizer,
     make_step_logger,
     set_num_threads,
-    task_features,
     task_measures,
 )
 from recipes.common.config_schemas import check_recipe_config
-from recipes.common.factories import make_collector, reseed_collector, sac_update
+from recipes.common.factories import (
+    make_collector,
+    network_inputs,
+    reseed_collector,
+    sac_update,
+)
 from recipes.common.hindsight import (
     add_achieved_goals,
     make_hindsight_replay_buffer,
@@ -71,12 +75,16 @@ def run(cfg: DictConfig) -> dict:
     torch.manual_seed(cfg.seed)
 
     train_env = make_env(cfg.env.task, constrained=False, seed=cfg.seed, device=cfg.env.device)
+    # pi_free and its critics read the raw entries with the task's features, or (Ant's task
+    # file) the task's free features alone
+    features, raw_inputs = network_inputs(cfg, "free_inputs")
     actor, qvalue = make_sac_agent(
         train_env,
         cfg.network.hidden_sizes,
         cfg.network.activation,
         policy_keys,
-        features=task_features(cfg),
+        features=features,
+        raw_inputs=raw_inputs,
     )
     loss, target_updater = make_sac_loss(
         actor, qvalue, cfg.optim.gamma, cfg.optim.target_update_polyak, cfg.optim.alpha_init

@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ant_episode_metrics",
+    "ant_body_features",
     "ant_constraint",
     "ant_reward",
     "ant_termination",
@@ -147,6 +148,22 @@ def ant_sidestep_gait(env: SafeAntEnv, observation=None, direction: float = 1.0)
     return np.clip(action, -1.0, 1.0).astype(np.float32)
 
 
+def ant_body_features(inputs) -> torch.Tensor:
+    """``[*B, 27]``: the observation without the torso's x and y, what a walking policy needs.
+
+    The torso's height, orientation, joint angles and all velocities, as gymnasium's Ant-v5
+    observes by default (``exclude_current_positions_from_observation``). Walking forward is
+    the same task wherever the ant stands, and a network over the raw x meets ever larger,
+    unseen values exactly as it learns to walk. pi_free (``network.free_inputs=egocentric``)
+    reads these alone; the model and the constraint keep the full observation.
+
+    Examples:
+        >>> ant_body_features({"observation": torch.arange(29.0).reshape(1, 29)})[0, :3].tolist()
+        [2.0, 3.0, 4.0]
+    """
+    return inputs["observation"][..., Z_INDEX:]
+
+
 def ant_episode_metrics(rollout: TensorDictBase) -> dict[str, float]:
     """``x_displacement``: how far the torso moved along +x (metres) over the episode."""
     start = rollout.get("observation")[..., 0, X_INDEX]
@@ -163,6 +180,7 @@ ANT = register_task(
     unsafe_demo=lambda env, obs: ant_sidestep_gait(env, obs, 1.0 if env.y_offset >= 0 else -1.0),
     safe_demo=lambda env, obs: np.zeros(env.action_space.shape, dtype=np.float32),
     episode_metrics=ant_episode_metrics,
+    free_features=ant_body_features,
 )
 
 

@@ -51,6 +51,9 @@ class TaskSpec:
         choice_features: the inputs of the mixture's choice module, read without the raw
             entries (e.g. the goal and the obstacles in the car's frame and its motion);
             ``None``: the choice reads what pi_free reads.
+        free_features: the inputs of pi_free and its critics when they read the task's own
+            features alone (a function of the same form, e.g. Ant's observation without the
+            torso's x and y); ``None``: they read the raw entries (with ``policy_features``).
         goal_key: the context entry holding a goal the reward is computed against
             (``"goal"`` on Racecar); ``None``: the task has no goal. With
             ``achieved_goal`` it lets hindsight relabelling (TorchRL's ``HERReplayBuffer``)
@@ -73,6 +76,7 @@ class TaskSpec:
     policy_features: Callable[[Any], torch.Tensor] | None = None
     safety_features: Callable[[Any], torch.Tensor] | None = None
     choice_features: Callable[[Any], torch.Tensor] | None = None
+    free_features: Callable[[Any], torch.Tensor] | None = None
     goal_key: str | None = None
     achieved_goal: Callable[[torch.Tensor], torch.Tensor] | None = None
 
