@@ -9,6 +9,12 @@ collector:  # Step I: SAC on the free twin
   total_frames: 100000
   init_random_frames: 2000
 
+replay_buffer:
+  # half of every SAC batch takes a goal the episode reached later (HER): without it pi_free
+  # stopped beside the goal, inside its turning circle, in 29-46 of 100 episodes
+  # (docs/design.md, "What pi_free reads, and hindsight goals")
+  hindsight_ratio: 0.5
+
 network:
   # pi_safe sees the obstacles nearest first in the car's frame and the car's motion, not the
   # goal or the absolute position (docs/design.md, "What pi_safe reads"); the choice module
