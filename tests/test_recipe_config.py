@@ -456,6 +456,44 @@ def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_valu
             )
 
 
+@pytest.mark.parametrize(
+    "made_with, stored_line, changed",
+    [
+        # before replay_buffer.hindsight_ratio existed (0: plain replay); Racecar's is 0.5 now
+        (
+            ["task=racecar", "replay_buffer.hindsight_ratio=0.0"],
+            "  hindsight_ratio: 0.0\n",
+            "replay_buffer.hindsight_ratio=0.5",
+        ),
+        # before network.free_inputs existed (task: the raw entries)
+        (
+            ["task=ant", "network.free_inputs=task"],
+            "  free_inputs: task\n",
+            "network.free_inputs=egocentric",
+        ),
+    ],
+)
+def test_a_step1_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_value(
+    tmp_path, made_with, stored_line, changed
+):
+    start(tmp_path, "step1_free", *made_with)
+    path = tmp_path / "step1_free" / "config.yaml"
+    text = path.read_text()
+    assert stored_line in text
+    path.write_text(text.replace(stored_line, ""))
+    steps = ["step1_free"]
+    check_recipe_config(
+        load("curriculum", f"run_dir={tmp_path}", *made_with), recipe="curriculum", steps=steps
+    )
+    key, value = changed.split("=")
+    with pytest.raises(ConfigError, match=rf"{key}: \S+ -> '?{value}"):
+        check_recipe_config(
+            load("curriculum", f"run_dir={tmp_path}", made_with[0], changed),
+            recipe="curriculum",
+            steps=steps,
+        )
+
+
 def test_safe_and_choice_inputs_are_checked_against_the_task_before_any_work():
     assert load("curriculum", "task=racecar").network.safe_inputs == "safety"
     assert load("curriculum", "task=reacher").network.safe_inputs == "task"

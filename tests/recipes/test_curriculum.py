@@ -146,6 +146,8 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
         assert 0.0 <= s1["pi_free_metrics_free_twin"][measure] <= 1.0
     stored = (tmp_path / "step1_free" / "config.yaml").read_text()
     assert f"task: {task}" in stored
+    if task == "racecar":  # its task file's Step I relabels goals (HERReplayBuffer)
+        assert "hindsight_ratio: 0.5" in stored
     for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
 
