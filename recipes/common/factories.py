@@ -27,6 +27,7 @@ __all__ = [
     "LOGGER_BACKENDS",
     "make_logger",
     "make_replay_buffer",
+    "make_free_agent",
     "make_sac_agent",
     "make_sac_loss",
     "sac_update",
@@ -325,6 +326,21 @@ def make_sac_agent(
         actor(td)
         qvalue(td)
     return actor, qvalue
+
+
+def make_free_agent(cfg, env: EnvBase, in_keys: Sequence[str]):
+    """pi_free and its Q network (:func:`make_sac_agent`) as ``cfg.network`` builds them:
+    over the raw entries with the task's features, or (``network.free_inputs=egocentric``)
+    over the task's free features alone. Step I trains them; Steps II-III rebuild pi_free."""
+    features, raw_inputs = network_inputs(cfg, "free_inputs")
+    return make_sac_agent(
+        env,
+        cfg.network.hidden_sizes,
+        cfg.network.activation,
+        in_keys,
+        features=features,
+        raw_inputs=raw_inputs,
+    )
 
 
 def _with_action(features, inputs) -> torch.Tensor:

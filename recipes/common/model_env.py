@@ -11,8 +11,8 @@ from torchrl.envs import EnvBase, TransformedEnv
 from recipes.common.checkpoint import StepArtifacts, derive_seed
 from recipes.common.factories import (
     make_dynamics_model,
+    make_free_agent,
     make_policy_network,
-    make_sac_agent,
     network_inputs,
 )
 from torchrl_safe.envs import LearnedModelEnv, TaskSpec, get_task, make_constraint, make_env
@@ -68,15 +68,7 @@ def load_step1(cfg, env: EnvBase):
             "(or curriculum.py) with the same run_dir first."
         )
     keys = policy_keys(get_task(cfg.env.task))
-    features, raw_inputs = network_inputs(cfg, "free_inputs")
-    actor, _ = make_sac_agent(
-        env,
-        cfg.network.hidden_sizes,
-        cfg.network.activation,
-        keys,
-        features=features,
-        raw_inputs=raw_inputs,
-    )
+    actor, _ = make_free_agent(cfg, env, keys)
     actor.load_state_dict(art.load("pi_free.pt"))
     model = make_dynamics_model(
         env, cfg.dynamics.hidden_sizes, cfg.dynamics.ensemble_size, cfg.network.activation

@@ -37,7 +37,6 @@ from recipes.common import (
     log_metrics,
     make_dynamics_model,
     make_replay_buffer,
-    make_sac_agent,
     make_sac_loss,
     make_sac_optimizer,
     make_step_logger,
@@ -47,7 +46,7 @@ from recipes.common import (
 from recipes.common.config_schemas import check_recipe_config
 from recipes.common.factories import (
     make_collector,
-    network_inputs,
+    make_free_agent,
     reseed_collector,
     sac_update,
 )
@@ -75,17 +74,9 @@ def run(cfg: DictConfig) -> dict:
     torch.manual_seed(cfg.seed)
 
     train_env = make_env(cfg.env.task, constrained=False, seed=cfg.seed, device=cfg.env.device)
-    # pi_free and its critics read the raw entries with the task's features, or (Ant's task
-    # file) the task's free features alone
-    features, raw_inputs = network_inputs(cfg, "free_inputs")
-    actor, qvalue = make_sac_agent(
-        train_env,
-        cfg.network.hidden_sizes,
-        cfg.network.activation,
-        policy_keys,
-        features=features,
-        raw_inputs=raw_inputs,
-    )
+    # pi_free and its critics: the raw entries with the task's features, or the task's free
+    # features alone (network.free_inputs)
+    actor, qvalue = make_free_agent(cfg, train_env, policy_keys)
     loss, target_updater = make_sac_loss(
         actor, qvalue, cfg.optim.gamma, cfg.optim.target_update_polyak, cfg.optim.alpha_init
     )
