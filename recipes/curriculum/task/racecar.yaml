@@ -36,6 +36,10 @@ safeguard:
   # 50 steps from the round's states) are labelled by the expert too: acting alone for a whole
   # episode it drifted where the rounds never let it (docs/design.md, "Labels where pi_safe goes")
   imagined_states: 2000
+  # half of those rollouts start from Step I's stored states: pi_free's fast approaches, where
+  # the mixture hands over at speed (with the hindsight Step I's faster pi_free, starting
+  # them all from the round's states left the mixture 11 / 206 / 21 violating steps)
+  imagined_starts: mixed
 
 mixture:
   rounds: 4
