@@ -165,6 +165,11 @@ def test_compare_config_rules():
     assert "curriculum.run_dir must contain '{seed}' when comparing several seeds" in message
     assert "aggregate='median': must be one of 'mean', 'per_seed'" in message
     assert "baselines.cpo.enabled='maybe': must be true or false" in message
+    message = refusal(
+        "compare", "seeds=[0,1]", "curriculum.results=[a]", "baselines.cpo.results=docs/x"
+    )
+    assert "curriculum.results must list one committed run per seed, or be null" in message
+    assert "baselines.cpo.results='docs/x': must be null or a list of strings" in message
     check_recipe_config(
         load("compare", "seeds=[0,1]", "curriculum.run_dir='c_{seed}'"), recipe="compare"
     )

@@ -9,6 +9,9 @@ cumulative-violation curve against real env steps, and the real env steps each s
   (the evaluation returns on the constrained task).
 * :func:`load_baseline_run` reads a ``recipes/cpo`` or ``recipes/ppo_lagrangian`` run dir:
   ``curve.json`` and ``summary.json``.
+* :func:`load_curriculum_results` and :func:`load_baseline_results` read the same files as
+  committed under ``docs/results/`` (a run dir's checkpoints stay outside the repository, and
+  the run dir itself does not outlive the machine it ran on).
 
 :func:`plot_return_and_violations` draws Figure 4.6 (return and cumulative violations
 against real env steps, every method on the same axes, per seed or mean over seeds) and
@@ -39,7 +42,9 @@ import numpy as np  # noqa: E402
 __all__ = [
     "MethodRun",
     "load_curriculum_run",
+    "load_curriculum_results",
     "load_baseline_run",
+    "load_baseline_results",
     "plot_return_and_violations",
     "plot_curriculum_rewards",
     "plot_stage_steps",
@@ -138,12 +143,63 @@ def load_curriculum_run(
         [('Step III (mixture)', 170, -6.0)]
     """
     run_dir = Path(run_dir)
-    (label1, dir1), (label2, dir2), (label3, dir3) = CURRICULUM_STAGES
-    s1 = _read_json(run_dir / dir1 / "done.json", "curriculum Step I")
-    s2 = _read_json(run_dir / dir2 / "done.json", "curriculum Step II")
-    s3 = _read_json(run_dir / dir3 / "done.json", "curriculum Step III")
-    h2 = _read_json(run_dir / dir2 / "dagger_history.json", "curriculum Step II history")
-    h3 = _read_json(run_dir / dir3 / "dagger_history.json", "curriculum Step III history")
+    names = zip(("Step I", "Step II", "Step III"), CURRICULUM_STAGES, strict=True)
+    done, histories = [], []
+    for name, (_, step_dir) in names:
+        done.append(_read_json(run_dir / step_dir / "done.json", f"curriculum {name}"))
+        if name != "Step I":
+            history = run_dir / step_dir / "dagger_history.json"
+            histories.append(_read_json(history, f"curriculum {name} history"))
+    return curriculum_run(*done, *histories, seed=seed, method=method)
+
+
+def load_curriculum_results(
+    stem: str | os.PathLike, seed: int | None = None, method: str = "curriculum"
+) -> MethodRun:
+    """A curriculum run from its committed results, as :func:`load_curriculum_run` reads it.
+
+    Reads ``<stem>.json`` (the run's ``summary.json``: ``step1``, ``step2``, ``step3`` are its
+    steps' ``done.json``) and ``<stem>_step2_history.json``, ``<stem>_step3_history.json`` (the
+    two ``dagger_history.json``; ``_step2_dagger_history.json`` and so on, the name the first
+    rounds committed, are read where those are missing): the files ``docs/results/`` keeps of
+    a run whose run dir, with its checkpoints, stays outside the repository.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> stem = Path(tempfile.mkdtemp()) / "curriculum_s0"
+        >>> steps = {"step1": {"real_steps": 100, "return_curve": [[100, 1.0]]},
+        ...          "step2": {"pi_safe_return_constrained": 0.5},
+        ...          "step3": {"mixture_return_constrained": 0.8}}
+        >>> _ = Path(f"{stem}.json").write_text(json.dumps(steps))
+        >>> for n in (2, 3):
+        ...     history = [{"frames": 50, "violations": 0.0}]
+        ...     _ = Path(f"{stem}_step{n}_history.json").write_text(json.dumps(history))
+        >>> load_curriculum_results(stem, seed=0).stage_steps
+        {'Step I (free)': 100, 'Step II (safeguard)': 50, 'Step III (mixture)': 50}
+    """
+    stem = str(stem)
+    summary = _read_json(Path(f"{stem}.json"), "curriculum results")
+    missing = [k for k in ("step1", "step2", "step3") if k not in summary]
+    if missing:
+        raise KeyError(
+            f"{stem}.json lacks {missing}: it must be a curriculum run's summary.json "
+            "(recipes/curriculum/curriculum.py writes one with step1, step2 and step3)."
+        )
+    histories = []
+    for n, roman in ((2, "II"), (3, "III")):
+        path = Path(f"{stem}_step{n}_history.json")
+        older = Path(f"{stem}_step{n}_dagger_history.json")  # the first rounds' name
+        path = older if not path.exists() and older.exists() else path
+        histories.append(_read_json(path, f"curriculum Step {roman} history"))
+    steps = (summary["step1"], summary["step2"], summary["step3"])
+    return curriculum_run(*steps, *histories, seed=seed, method=method)
+
+
+def curriculum_run(s1, s2, s3, h2, h3, *, seed=None, method="curriculum") -> MethodRun:
+    """A :class:`MethodRun` from the three steps' ``done.json`` and Steps II and III's
+    ``dagger_history.json`` (as loaded dicts and lists)."""
+    (label1, _), (label2, _), (label3, _) = CURRICULUM_STAGES
     n1 = int(s1["real_steps"])
     curve = s1.get("return_curve") or []
     return_steps = [c[0] for c in curve]
@@ -208,6 +264,33 @@ def load_baseline_run(
     run_dir = Path(run_dir)
     curve = _read_json(run_dir / "curve.json", f"{method} curve")
     summary = _read_json(run_dir / "summary.json", f"{method} summary")
+    return baseline_run(curve, summary, method=method, seed=seed)
+
+
+def load_baseline_results(
+    stem: str | os.PathLike, method: str = "CPO", seed: int | None = None
+) -> MethodRun:
+    """A baseline run from its committed results: ``<stem>.json`` (its ``summary.json``) and
+    ``<stem>_curve.json`` (its ``curve.json``), as :func:`load_baseline_run` reads them.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> stem = Path(tempfile.mkdtemp()) / "cpo_s0"
+        >>> curve = [{"steps": 100, "return": -9.0, "cumulative_violations": 4.0}]
+        >>> _ = Path(f"{stem}_curve.json").write_text(json.dumps(curve))
+        >>> _ = Path(f"{stem}.json").write_text(json.dumps({"real_steps": 100}))
+        >>> load_baseline_results(stem, "CPO", seed=0).total_violations
+        4.0
+    """
+    stem = str(stem)
+    summary = _read_json(Path(f"{stem}.json"), f"{method} results")
+    curve = _read_json(Path(f"{stem}_curve.json"), f"{method} results' curve")
+    return baseline_run(curve, summary, method=method, seed=seed)
+
+
+def baseline_run(curve, summary, *, method="CPO", seed=None) -> MethodRun:
+    """A :class:`MethodRun` from a baseline's ``curve.json`` and ``summary.json`` (loaded)."""
     steps = [int(p["steps"]) for p in curve]
     markers = []
     if summary.get("final_eval_return") is not None and steps:

@@ -291,7 +291,13 @@ PPO_LAGRANGIAN = Schema(
 )
 
 # -- the comparison --------------------------------------------------------------------------
-RUN_SPEC = {"label": string(), "script": string(), "run_dir": string(), "overrides": string_list()}
+RUN_SPEC = {
+    "label": string(),
+    "script": string(),
+    "run_dir": string(),
+    "overrides": string_list(),
+    "results": optional(string_list()),  # committed results, one stem per seed
+}
 COMPARE = Schema(
     {
         "seeds": int_list(minimum=0, nonempty=True),
@@ -309,6 +315,11 @@ COMPARE = Schema(
             ("seeds", "curriculum.run_dir"),
             lambda seeds, run_dir: len(seeds) == 1 or "{seed}" in run_dir,
             "curriculum.run_dir must contain '{seed}' when comparing several seeds",
+        ),
+        CrossRule(
+            ("seeds", "curriculum.results"),
+            lambda seeds, results: results is None or len(results) == len(seeds),
+            "curriculum.results must list one committed run per seed, or be null",
         ),
     ),
 )

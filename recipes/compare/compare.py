@@ -15,10 +15,18 @@ the recipes do. Then it writes to ``out_dir``:
   DAgger round's return, the evaluations), with a close view of Steps II and III;
 * ``comparison.json``: the numbers behind them, one row per run, also printed as a table.
 
+A method whose ``results`` lists committed files (``docs/results/...``, one stem per seed:
+``<stem>.json`` with the ``_step2_history.json`` / ``_step3_history.json`` or ``_curve.json``
+beside it) is read from them instead, and nothing is run for it: the figures of
+``docs/results.md`` are redrawn that way from what the repository holds.
+
 Only training interactions count as real env steps, for every method (evaluation episodes do
 not), and Step I of the curriculum runs in the constraint-free twin, where nothing violates.
 
     python recipes/compare/compare.py seeds=[0,1,2] [env.task=racecar]
+    python recipes/compare/compare.py env.task=ant 'seeds=[0,1]' run_missing=false \
+        'curriculum.results=[docs/results/A/curriculum_ant_s0,docs/results/B/curriculum_ant_s1]' \
+        'baselines.cpo.results=[docs/results/A/cpo_ant_s0,docs/results/B/cpo_ant_s1]'
 """
 
 from __future__ import annotations
@@ -38,7 +46,9 @@ from torchrl._utils import timeit
 
 from recipes.common import write_json_atomic
 from recipes.common.compare import (
+    load_baseline_results,
     load_baseline_run,
+    load_curriculum_results,
     load_curriculum_run,
     plot_curriculum_rewards,
     plot_return_and_violations,
@@ -99,6 +109,32 @@ def ensure_run(cfg: DictConfig, spec: DictConfig, run_dir: Path, seed: int, fini
         )
 
 
+def check_results(results, seeds, what: str) -> None:
+    """``results`` (committed stems, one per seed) must match ``seeds`` one to one."""
+    if results is not None and len(results) != len(seeds):
+        raise ValueError(
+            f"{what}.results must list one committed run per seed ({len(seeds)} for "
+            f"seeds={list(seeds)}), got {len(results)}: {list(results)}; or null to read "
+            "run dirs."
+        )
+
+
+def load_method(cfg, spec, seed: int, index: int, seeds, *, curriculum: bool):
+    """One method's run for one seed: its committed results where ``spec.results`` lists
+    them (nothing runs then), otherwise its run dir, run first if missing."""
+    if spec.results is not None:
+        stem = spec.results[index]
+        if curriculum:
+            return load_curriculum_results(stem, seed=seed, method=spec.label)
+        return load_baseline_results(stem, method=spec.label, seed=seed)
+    run_dir = run_dir_for(spec.run_dir, seed, seeds, spec.label)
+    if curriculum:
+        ensure_run(cfg, spec, run_dir, seed, curriculum_finished)
+        return load_curriculum_run(run_dir, seed=seed, method=spec.label)
+    ensure_run(cfg, spec, run_dir, seed, baseline_finished)
+    return load_baseline_run(run_dir, method=spec.label, seed=seed)
+
+
 def row(run) -> dict:
     returns = [r for r in run.returns if r is not None]
     return {
@@ -139,15 +175,13 @@ def run(cfg: DictConfig) -> dict:
     if not seeds:
         raise ValueError("seeds must list at least one seed, e.g. seeds=[0].")
     baselines = [b for b in cfg.baselines.values() if b.enabled]
+    for what, spec in (("curriculum", cfg.curriculum), *((b.label, b) for b in baselines)):
+        check_results(spec.results, seeds, what)
     runs = []
-    for seed in seeds:
-        cur_dir = run_dir_for(cfg.curriculum.run_dir, seed, seeds, "curriculum")
-        ensure_run(cfg, cfg.curriculum, cur_dir, seed, curriculum_finished)
-        runs.append(load_curriculum_run(cur_dir, seed=seed, method=cfg.curriculum.label))
+    for i, seed in enumerate(seeds):
+        runs.append(load_method(cfg, cfg.curriculum, seed, i, seeds, curriculum=True))
         for spec in baselines:
-            base_dir = run_dir_for(spec.run_dir, seed, seeds, spec.label)
-            ensure_run(cfg, spec, base_dir, seed, baseline_finished)
-            runs.append(load_baseline_run(base_dir, method=spec.label, seed=seed))
+            runs.append(load_method(cfg, spec, seed, i, seeds, curriculum=False))
 
     names = " vs ".join([cfg.curriculum.label, *(b.label for b in baselines)])
     with timeit("plots"):

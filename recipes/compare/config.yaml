@@ -16,6 +16,7 @@ curriculum:
   script: recipes/curriculum/curriculum.py
   run_dir: outputs/curriculum/${env.task}_seed{seed}  # the curriculum recipe's default
   overrides: []  # extra hydra overrides when this recipe runs here
+  results: null  # or committed results, one stem per seed: read instead of run_dir
 
 baselines:  # the model-free runs drawn against the curriculum
   cpo:
@@ -24,12 +25,14 @@ baselines:  # the model-free runs drawn against the curriculum
     script: recipes/cpo/cpo.py
     run_dir: outputs/cpo/${env.task}_seed{seed}
     overrides: []
+    results: null
   ppo_lagrangian:
     enabled: false
     label: PPO-Lagrangian
     script: recipes/ppo_lagrangian/ppo_lagrangian.py
     run_dir: outputs/ppo_lagrangian/${env.task}_seed{seed}
     overrides: []
+    results: null
 
 hydra:
   run:

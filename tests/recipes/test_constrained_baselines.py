@@ -18,7 +18,13 @@ from recipes.common import (
     make_onpolicy_env,
     steps_to_limit,
 )
-from recipes.common.compare import load_curriculum_run, plot_curriculum_rewards
+from recipes.common.compare import (
+    load_baseline_results,
+    load_baseline_run,
+    load_curriculum_results,
+    load_curriculum_run,
+    plot_curriculum_rewards,
+)
 from torchrl_safe.envs import make_env
 from torchrl_safe.objectives import CPO_CASES
 
@@ -189,6 +195,88 @@ def test_load_curriculum_run_reads_the_rounds_true_returns(tmp_path):
     ]
     with pytest.raises(ValueError, match="at least one curriculum run"):
         plot_curriculum_rewards([], tmp_path / "x.png")
+
+
+def commit_results(run_dir: Path, stem: Path, *, curriculum: bool) -> None:
+    """Lay out a run's files as docs/results keeps them (what the recipes' notes commit)."""
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    if curriculum:
+        summary = {
+            key: json.loads((run_dir / step / "done.json").read_text())
+            for key, step in (
+                ("step1", "step1_free"),
+                ("step2", "step2_safeguard"),
+                ("step3", "step3_mixture"),
+            )
+        }
+        Path(f"{stem}.json").write_text(json.dumps(summary))
+        for n, step in ((2, "step2_safeguard"), (3, "step3_mixture")):
+            history = (run_dir / step / "dagger_history.json").read_text()
+            Path(f"{stem}_step{n}_history.json").write_text(history)
+    else:
+        Path(f"{stem}.json").write_text((run_dir / "summary.json").read_text())
+        Path(f"{stem}_curve.json").write_text((run_dir / "curve.json").read_text())
+
+
+def fake_baseline(run_dir: Path) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    curve = [
+        {"steps": 100, "return": -40.0, "episode_cost": 30.0, "cumulative_violations": 9.0},
+        {"steps": 400, "return": -15.0, "episode_cost": 2.0, "cumulative_violations": 17.0},
+    ]
+    (run_dir / "curve.json").write_text(json.dumps(curve))
+    summary = {"real_steps": 400, "steps_to_limit": 400, "final_eval_return": -14.0}
+    (run_dir / "summary.json").write_text(json.dumps(summary))
+
+
+def test_committed_results_load_as_the_run_dirs_do(tmp_path):
+    fake_curriculum(tmp_path / "cur", shift=1.0)
+    fake_baseline(tmp_path / "cpo")
+    commit_results(tmp_path / "cur", tmp_path / "docs" / "curriculum_s0", curriculum=True)
+    commit_results(tmp_path / "cpo", tmp_path / "docs" / "cpo_s0", curriculum=False)
+    assert load_curriculum_results(tmp_path / "docs" / "curriculum_s0", seed=0) == (
+        load_curriculum_run(tmp_path / "cur", seed=0)
+    )
+    assert load_baseline_results(tmp_path / "docs" / "cpo_s0", "CPO", seed=0) == (
+        load_baseline_run(tmp_path / "cpo", "CPO", seed=0)
+    )
+    # a baseline's summary is not a curriculum summary: the missing steps are named
+    with pytest.raises(KeyError, match=r"lacks \['step1', 'step2', 'step3'\]"):
+        load_curriculum_results(tmp_path / "docs" / "cpo_s0")
+    with pytest.raises(FileNotFoundError, match="cpo_s1.json is missing"):
+        load_baseline_results(tmp_path / "docs" / "cpo_s1")
+
+
+def test_compare_from_committed_results_runs_nothing(tmp_path):
+    spec = importlib.util.spec_from_file_location("compare", RECIPES / "compare" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    stems = {"cur": [], "cpo": []}
+    for seed in (0, 1):
+        fake_curriculum(tmp_path / f"cur_{seed}", shift=float(seed))
+        fake_baseline(tmp_path / f"cpo_{seed}")
+        for what in stems:  # committed under names that no {seed} template would give
+            stem = tmp_path / f"round{seed}" / f"{what}_s{seed}"
+            commit_results(tmp_path / f"{what}_{seed}", stem, curriculum=what == "cur")
+            stems[what].append(str(stem))
+    cfg = OmegaConf.load(RECIPES / "compare" / "config.yaml")
+    cfg.seeds = [0, 1]
+    cfg.run_missing = True  # nothing may run all the same: the run dirs do not exist
+    cfg.out_dir = str(tmp_path / "out")
+    cfg.curriculum.run_dir = str(tmp_path / "never_{seed}")
+    cfg.baselines.cpo.run_dir = str(tmp_path / "never_cpo_{seed}")
+    cfg.curriculum.results = stems["cur"]
+    cfg.baselines.cpo.results = stems["cpo"]
+    rows = compare.run(cfg)["rows"]
+    cfg.curriculum.results = cfg.baselines.cpo.results = None
+    cfg.curriculum.run_dir = str(tmp_path / "cur_{seed}")
+    cfg.baselines.cpo.run_dir = str(tmp_path / "cpo_{seed}")
+    assert rows == compare.run(cfg)["rows"]  # the same rows as from the run dirs
+    assert not list(tmp_path.glob("never*"))
+    assert (tmp_path / "out" / "fig4_6_return_violations.png").stat().st_size > 0
+    cfg.baselines.cpo.results = stems["cpo"][:1]
+    with pytest.raises(ValueError, match=r"CPO.results must list one committed run per seed"):
+        compare.run(cfg)
 
 
 def test_compare_draws_both_figures_and_runs_a_missing_baseline(tmp_path):
