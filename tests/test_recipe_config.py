@@ -154,6 +154,21 @@ def test_interpolations_are_checked_resolved():
     )
 
 
+def test_switch_sequences_need_room_for_every_one_switch_sequence():
+    message = refusal(
+        "curriculum",
+        "mixture.sequences=switches",
+        "mixture.horizon=10",
+        "mixture.num_candidates=19",
+    )
+    assert "mixture.num_candidates must be >= 2 * mixture.horizon" in message
+    assert "mixture.sequences='sobol': must be one of 'random', 'switches'" in refusal(
+        "curriculum", "mixture.sequences=sobol"
+    )
+    cfg = load("curriculum", "mixture.sequences=switches", "mixture.horizon=10")
+    check_recipe_config(cfg, recipe="curriculum")  # the default 64 candidates are enough
+
+
 def test_compare_config_rules():
     message = refusal(
         "compare",

@@ -180,6 +180,7 @@ CURRICULUM = Schema(
         "mixture.safe_threshold": real(0, 1, low_open=True, high_open=True),
         "mixture.safety_margin": optional(NON_NEGATIVE),  # null: planner.safety_margin
         "mixture.first_choice": one_of("best", "committed"),  # ChoicePlanner(first_choice=)
+        "mixture.sequences": one_of("random", "switches"),  # ChoicePlanner(sequences=)
         "mixture.hold_steps": integer(minimum=0),  # MixtureActor(hold_steps=)
         "mixture.prior_states": integer(minimum=0),  # Step I states labelled by the model
         "mixture.beta": UNIT,
@@ -191,6 +192,13 @@ CURRICULUM = Schema(
         *(_feature_inputs_rule(option) for option in FEATURE_INPUTS),
         _at_most("collector.frames_per_batch", "collector.total_frames"),
         _at_most("collector.init_random_frames", "collector.total_frames"),
+        # sequences=switches puts all 2 + 2 (k - 1) one-switch sequences among the candidates
+        CrossRule(
+            ("mixture.sequences", "mixture.num_candidates", "mixture.horizon"),
+            lambda sequences, m, k: sequences != "switches" or m >= 2 * k,
+            "mixture.num_candidates must be >= 2 * mixture.horizon with "
+            "mixture.sequences=switches (every choice sequence with at most one switch)",
+        ),
         # each of Step I's collector workers collects an equal share of every batch
         CrossRule(
             ("collector.frames_per_batch", "collector.num_workers"),
@@ -478,6 +486,7 @@ ADDED_KEYS = {
     "network.free_inputs": "task",
     "network.safe_inputs": "task",
     "network.choice_inputs": "task",
+    "mixture.sequences": "random",
 }
 
 

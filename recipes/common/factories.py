@@ -59,7 +59,7 @@ def task_features(cfg):
 #: option -> (the value that does so, the ``TaskSpec`` attribute holding those features).
 #: Their other value, ``task``, gives the network what pi_free reads.
 FEATURE_INPUTS = {
-    "free_inputs": ("egocentric", "free_features"),  # pi_free and its critics (make_sac_agent)
+    "free_inputs": ("egocentric", "free_features"),  # pi_free and its critics (make_free_agent)
     "safe_inputs": ("safety", "safety_features"),  # pi_safe (model_env.make_safe_policy)
     "choice_inputs": ("egocentric", "choice_features"),  # the choice (make_choice_module)
 }

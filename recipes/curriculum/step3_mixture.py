@@ -109,6 +109,7 @@ def run(cfg: DictConfig) -> dict:
         num_candidates=cfg.mixture.num_candidates,
         safety_margin=choice_margin(cfg),
         first_choice=cfg.mixture.first_choice,
+        sequences=cfg.mixture.sequences,
     )
     # where no choice sequence is predicted safe, Step II's safeguard planner (free to pick any
     # action) acts instead, labelled SAFE: what runs in the real env must be predicted safe

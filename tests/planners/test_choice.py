@@ -15,6 +15,7 @@ from torchrl.envs import TransformedEnv
 
 from torchrl_safe.envs import LearnedModelEnv
 from torchrl_safe.planners import ChoicePlanner, PredictedSafety
+from torchrl_safe.planners.choice import one_switch_sequences
 from torchrl_safe.transforms import ConstraintDistance, PotentialFieldReward
 
 
@@ -105,6 +106,9 @@ def test_plan_follows_the_chosen_policies_on_the_predicted_states():
         ({"first_choice": "last"}, "first_choice must be one of"),
         ({"first_choice": "committed", "include_constant": False}, "include_constant=True"),
         ({"first_choice": "committed"}, "needs a safety_margin"),
+        ({"sequences": "sobol"}, "sequences must be one of"),
+        ({"sequences": "switches", "include_constant": False}, "needs include_constant=True"),
+        ({"sequences": "switches", "num_candidates": 5}, r"needs num_candidates >= 6"),
     ],
 )
 def test_bad_arguments(kwargs, match):
@@ -144,3 +148,54 @@ def test_committed_first_choice_switches_as_soon_as_free_alone_would_violate():
             assert by_committed == 1, f"x={x}: committed switched later than best"
     # the rules differ: somewhere "best" still chooses FREE although FREE alone would crash
     assert any(b == 0 and c == 1 and not ok for _, b, c, ok in rows), rows
+
+
+def test_one_switch_sequences_are_every_plan_with_at_most_one_switch():
+    for p, k in ((2, 1), (2, 6), (3, 4)):
+        seqs = one_switch_sequences(p, k)
+        assert seqs.shape == (p + p * (p - 1) * (k - 1), k) and seqs.dtype == torch.int64
+        assert torch.equal(seqs[:p], torch.arange(p).unsqueeze(-1).expand(p, k))
+        switches = (seqs[:, 1:] != seqs[:, :-1]).sum(-1)
+        assert switches.max() <= 1 and len({tuple(r) for r in seqs.tolist()}) == len(seqs)
+
+
+def test_switches_finds_the_detours_random_sequences_miss():
+    # in front of the wall: the best plan is "SAFE for a few steps to get round, then FREE";
+    # independent choices flip about every other step and rarely hold that shape
+    real = PointMassEnv()
+    env = model_env(real)
+    td = real.reset()
+    kwargs = {"planning_horizon": 10, "num_candidates": 32, "safety_margin": 0.0}
+    planners = {
+        seq: ChoicePlanner(env, policies(), sequences=seq, **kwargs)
+        for seq in ("random", "switches")
+    }
+    better = 0
+    states = [(x, vx) for x in (0.2, 0.4, 0.5, 0.6, 0.7) for vx in (0.5, 1.0, 1.5)]
+    for x, vx in states:
+        state = td.clone()
+        state["observation"] = torch.tensor([x, 0.0, vx, 0.0])
+        returns = {}
+        for seq, planner in planners.items():
+            torch.manual_seed(0)
+            plan = planner.plan(state.clone())
+            returns[seq] = float(plan["return"])
+        better += returns["switches"] > returns["random"]
+    assert better >= 12, f"switches planned a higher return in only {better} of {len(states)}"
+    # with exactly the one-switch candidates, nothing random is left: every plan has <= 1 switch
+    exact = ChoicePlanner(
+        env,
+        policies(),
+        planning_horizon=10,
+        num_candidates=20,
+        sequences="switches",
+        safety_margin=0.0,
+    )
+    state = td.clone()
+    state["observation"] = torch.tensor([0.5, 0.0, 1.0, 0.0])
+    choices = exact.plan(state)["choices"]
+    assert int((choices[1:] != choices[:-1]).sum()) <= 1
+    torch.manual_seed(3)
+    first = exact(state.clone())
+    torch.manual_seed(3)
+    assert torch.equal(exact(state.clone())["plan", "choices"], first["plan", "choices"])

@@ -33,6 +33,7 @@ TINY = [
     "mixture.steps_per_round=60",
     "mixture.num_candidates=8",
     "mixture.horizon=4",
+    "mixture.sequences=switches",  # every one-switch choice sequence first (off by default)
     "mixture.epochs=2",
     "eval.episodes=1",
 ]

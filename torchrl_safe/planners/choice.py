@@ -23,10 +23,38 @@ from torchrl_safe.planners.random_shooting import (
     set_rollout_keys,
 )
 
-__all__ = ["ChoicePlanner", "FIRST_CHOICE_RULES"]
+__all__ = ["ChoicePlanner", "CHOICE_SEQUENCES", "FIRST_CHOICE_RULES", "one_switch_sequences"]
 
 #: accepted values of ``first_choice``.
 FIRST_CHOICE_RULES = ("best", "committed")
+#: accepted values of ``sequences``.
+CHOICE_SEQUENCES = ("random", "switches")
+
+
+def one_switch_sequences(policies: int, horizon: int, device=None) -> torch.Tensor:
+    """Every choice sequence with at most one switch: ``[P + P (P - 1) (k - 1), k]``.
+
+    First the ``P`` constant sequences (policy ``p`` for all ``k`` steps, in order), then, for
+    each switch step ``j = 1 .. k-1`` and each ordered pair ``a != b``, policy ``a`` for the
+    first ``j`` steps and ``b`` after.
+
+    Examples:
+        >>> one_switch_sequences(2, 3)
+        tensor([[0, 0, 0],
+                [1, 1, 1],
+                [0, 1, 1],
+                [1, 0, 0],
+                [0, 0, 1],
+                [1, 1, 0]])
+    """
+    steps = torch.arange(horizon, device=device)
+    rows = [torch.full((horizon,), p, dtype=torch.int64, device=device) for p in range(policies)]
+    for j in range(1, horizon):
+        for a in range(policies):
+            for b in range(policies):
+                if a != b:
+                    rows.append(torch.where(steps < j, a, b).to(torch.int64))
+    return torch.stack(rows)
 
 
 class ChoicePlanner(MPCPlannerBase):
@@ -60,6 +88,15 @@ class ChoicePlanner(MPCPlannerBase):
     Keyword Args:
         choice_key (NestedKey): where the first choice is written. Default ``"choice"``.
         include_constant (bool): include the ``P`` constant sequences. Default ``True``.
+        sequences (str): how the candidates are drawn. ``"random"`` (default, the thesis):
+            each choice uniform and independent of the others. ``"switches"``: every
+            sequence with at most one switch first (:func:`one_switch_sequences`: keep one
+            policy for ``j`` steps, then the other, for every ``j``), the remaining
+            candidates random as above. With two sub-policies and ``k = 10`` that is 20 of
+            the ``M`` candidates. Independent choices switch about every other step, so a
+            plan such as "SAFE for four steps to get round, then FREE" is rarely among them,
+            although it is the plan a detour needs; every such plan is among these. Needs
+            ``include_constant`` and ``M >= P + P (P - 1) (k - 1)``.
         deterministic_policies (bool): run the sub-policies under
             ``ExplorationType.DETERMINISTIC`` while planning. Default ``True``.
         first_choice (str): ``"best"`` (default, the thesis): the first choice of the best
@@ -110,6 +147,7 @@ class ChoicePlanner(MPCPlannerBase):
         *,
         choice_key: NestedKey = "choice",
         include_constant: bool = True,
+        sequences: str = "random",
         deterministic_policies: bool = True,
         first_choice: str = "best",
         action_key: NestedKey = "action",
@@ -143,6 +181,23 @@ class ChoicePlanner(MPCPlannerBase):
                 "sequences' predicted safety)."
             )
         self.first_choice = first_choice
+        if sequences not in CHOICE_SEQUENCES:
+            raise ValueError(f"sequences must be one of {CHOICE_SEQUENCES}, got {sequences!r}.")
+        if sequences == "switches":
+            if not self.include_constant:
+                raise ValueError(
+                    "sequences='switches' starts with the constant sequences: it needs "
+                    "include_constant=True."
+                )
+            p, k = len(policies), self.planning_horizon
+            needed = p + p * (p - 1) * (k - 1)
+            if self.num_candidates < needed:
+                raise ValueError(
+                    f"sequences='switches' with {p} policies and planning_horizon={k} needs "
+                    f"num_candidates >= {needed} (every sequence with at most one switch), "
+                    f"got {num_candidates}."
+                )
+        self.sequences = sequences
         self.choice_key = choice_key
         set_rollout_keys(
             self,
@@ -165,7 +220,10 @@ class ChoicePlanner(MPCPlannerBase):
     def _sample_choices(self, batch: torch.Size, device) -> torch.Tensor:
         p, m, k = len(self.policies), self.num_candidates, self.planning_horizon
         choices = torch.randint(p, (*batch, m, k), device=device)
-        if self.include_constant:
+        if self.sequences == "switches":
+            fixed = one_switch_sequences(p, k, device)  # the constants first, as below
+            choices[..., : fixed.shape[0], :] = fixed
+        elif self.include_constant:
             constant = torch.arange(p, device=device).unsqueeze(-1).expand(p, k)
             choices[..., :p, :] = constant
         return choices
