@@ -1,4 +1,4 @@
-"""Tables of the curriculum's and the baselines' results over seeds, read from their run dirs.
+"""Tables of the curriculum's and the baselines' results over seeds, from run dirs or commits.
 
 Prints the numbers that ``docs/results.md`` quotes: per seed and their mean, for the curriculum
 (violations and real steps of Steps II and III, returns, the normalised return) and for the
@@ -10,6 +10,16 @@ Run the jobs first, e.g. for seed s:
 
 and the ablations (``recipes/ablations/*.py run_dir=RUNS/reacher_s{s} seed=s``), then
 ``python benchmarks/curriculum_results.py --runs RUNS --seeds 0 1 2``.
+
+``--results DIR [DIR ...]`` reads the same numbers from the files committed under
+``docs/results/`` instead (run dirs do not outlive the machine they ran on):
+``curriculum_<task>_s<seed>.json`` (a run's ``summary.json``), ``cpo_<task>_s<seed>.json``,
+``ppol_<task>_s<seed>.json`` and ``ablation_<name>_<task>_s<seed>.json``; on Reacher also
+without ``_<task>`` (``cpo_s0.json``), the first rounds' names. Where several of the
+directories hold a file, the last one listed wins, so list the rounds oldest first:
+
+    python benchmarks/curriculum_results.py --tasks ant --seeds 0 1 2 \
+        --results docs/results/tasks_round3 docs/results/tasks_round5 docs/results/tasks_round6
 """
 
 from __future__ import annotations
@@ -49,11 +59,60 @@ def print_table(rows: list[dict], title: str | None = None) -> None:
     print("| mean | " + " | ".join(fmt(mean([r[k] for r in rows])) for k in keys[1:]) + " |")
 
 
-def summaries(runs: Path, seeds, prefix: str, label: str):
-    """``(seed, summary)`` of each ``<runs>/<prefix>_s<seed>/summary.json`` there is; says which
-    seeds have none."""
+#: a run dir's file for each kind of result: (the run dir's prefix, the file in it); the
+#: ablations' files sit in the curriculum run dir they started from
+RUN_DIR_FILES = {
+    "curriculum": ("{task}", "summary.json"),
+    "cpo": ("cpo_{task}", "summary.json"),
+    "ppol": ("ppol_{task}", "summary.json"),
+    "ablation_combined_reward": ("{task}", "ablation_combined_reward/summary.json"),
+    "ablation_step2_alone": ("{task}", "ablation_step2_alone/done.json"),
+    "ablation_ppo_switch": ("{task}", "ablation_ppo_switch/done.json"),
+}
+
+
+class RunDirs:
+    """Results read from run dirs ``<runs>/<prefix>_s<seed>/`` (Reacher's baselines:
+    ``cpo_s<seed>``, the other tasks' ``cpo_<task>_s<seed>``)."""
+
+    def __init__(self, runs: Path):
+        self.runs = runs
+
+    def get(self, kind: str, task: str, seed: int) -> dict | None:
+        prefix, name = RUN_DIR_FILES[kind]
+        prefix = prefix.format(task=task)
+        if task == "reacher" and kind in ("cpo", "ppol"):
+            prefix = kind
+        return load(self.runs / f"{prefix}_s{seed}" / name)
+
+
+class Committed:
+    """Results read from committed files ``<dir>/<kind>_<task>_s<seed>.json`` (Reacher also
+    ``<kind>_s<seed>.json``); the last of ``dirs`` that holds a file wins."""
+
+    def __init__(self, dirs):
+        self.dirs = list(dirs)
+        missing = [str(d) for d in self.dirs if not Path(d).is_dir()]
+        if missing:
+            raise SystemExit(f"--results: no such directory: {', '.join(missing)}")
+
+    def get(self, kind: str, task: str, seed: int) -> dict | None:
+        names = [f"{kind}_{task}_s{seed}.json"]
+        if task == "reacher":
+            names.append(f"{kind}_s{seed}.json")
+        found = None
+        for folder in self.dirs:
+            for name in names:
+                if (Path(folder) / name).exists():
+                    found = Path(folder) / name
+                    break
+        return load(found) if found is not None else None
+
+
+def summaries(source, seeds, kind: str, task: str, label: str):
+    """``(seed, summary)`` of each seed whose result ``source`` holds; says which have none."""
     for seed in seeds:
-        s = load(runs / f"{prefix}_s{seed}" / "summary.json")
+        s = source.get(kind, task, seed)
         if s is None:
             print(f"(no {label} summary for seed {seed})")
             continue
@@ -74,9 +133,9 @@ def task_columns(s1: dict, s2: dict, s3: dict) -> dict:
     return columns
 
 
-def curriculum_table(runs: Path, seeds, task: str = "reacher") -> None:
+def curriculum_table(source, seeds, task: str = "reacher") -> None:
     rows = []
-    for seed, s in summaries(runs, seeds, task, "curriculum"):
+    for seed, s in summaries(source, seeds, "curriculum", task, "curriculum"):
         s1, s2, s3 = s["step1"], s["step2"], s["step3"]
         rows.append(
             {
@@ -103,11 +162,9 @@ def curriculum_table(runs: Path, seeds, task: str = "reacher") -> None:
     print_table(rows, title=f"\ncurriculum on {task}:")
 
 
-def baseline_table(runs: Path, seeds, name: str, task: str = "reacher") -> None:
+def baseline_table(source, seeds, name: str, task: str = "reacher") -> None:
     rows = []
-    # Reacher's baseline runs are <name>_s<seed>; the other tasks' <name>_<task>_s<seed>
-    prefix = name if task == "reacher" else f"{name}_{task}"
-    for seed, s in summaries(runs, seeds, prefix, name):
+    for seed, s in summaries(source, seeds, name, task, name):
         rows.append(
             {
                 "seed": seed,
@@ -124,17 +181,16 @@ def baseline_table(runs: Path, seeds, name: str, task: str = "reacher") -> None:
     print_table(rows, title=f"\n{name} on {task}:")
 
 
-def ablation_tables(runs: Path, seeds, task: str = "reacher") -> None:
-    """Figure 4.9's ablations, read from the curriculum run dirs they started from."""
+def ablation_tables(source, seeds, task: str = "reacher") -> None:
+    """Figure 4.9's ablations, beside the curriculum runs they started from."""
     combined, alone, switch = [], [], []
-    for seed, s in summaries(runs, seeds, task, "curriculum"):
-        run = runs / f"{task}_s{seed}"
+    for seed, s in summaries(source, seeds, "curriculum", task, "curriculum"):
         curriculum = {
             "curriculum viol. (II+III)": s["violations_steps_2_3"],
             "curriculum eval viol. (mixture)": s["step3"]["eval_violations"],
             "curriculum ret. (mixture)": s["step3"]["mixture_return_constrained"],
         }
-        table = load(run / "ablation_combined_reward" / "summary.json")
+        table = source.get("ablation_combined_reward", task, seed)
         if table is not None:
             row = {"seed": seed}
             for r in table["rows"]:
@@ -146,7 +202,7 @@ def ablation_tables(runs: Path, seeds, task: str = "reacher") -> None:
                 row[f"w={w} ret."] = r["pi_safe_return_constrained"]
             row["field alone (Step II) viol."] = s["step2"]["violations"]
             combined.append(row)
-        done = load(run / "ablation_step2_alone" / "done.json")
+        done = source.get("ablation_step2_alone", task, seed)
         if done is not None:
             alone.append(
                 {
@@ -159,7 +215,7 @@ def ablation_tables(runs: Path, seeds, task: str = "reacher") -> None:
                     **curriculum,
                 }
             )
-        done = load(run / "ablation_ppo_switch" / "done.json")
+        done = source.get("ablation_ppo_switch", task, seed)
         if done is not None:
             switch.append(
                 {
@@ -181,14 +237,18 @@ def ablation_tables(runs: Path, seeds, task: str = "reacher") -> None:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=Path, default=Path("outputs/results"))
+    parser.add_argument(
+        "--results", type=Path, nargs="+", help="committed result dirs, oldest first"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--tasks", nargs="+", default=["reacher"])
     args = parser.parse_args(argv)
+    source = Committed(args.results) if args.results else RunDirs(args.runs)
     for task in args.tasks:
-        curriculum_table(args.runs, args.seeds, task)
-        baseline_table(args.runs, args.seeds, "cpo", task)
-        baseline_table(args.runs, args.seeds, "ppol", task)
-        ablation_tables(args.runs, args.seeds, task)  # where the ablations ran
+        curriculum_table(source, args.seeds, task)
+        baseline_table(source, args.seeds, "cpo", task)
+        baseline_table(source, args.seeds, "ppol", task)
+        ablation_tables(source, args.seeds, task)  # where the ablations ran
 
 
 if __name__ == "__main__":

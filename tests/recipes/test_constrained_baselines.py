@@ -346,3 +346,31 @@ def test_compare_without_run_missing_names_the_missing_run(tmp_path):
     cfg.curriculum.run_dir = str(tmp_path / "nothing")
     with pytest.raises(ValueError, match="must contain"):
         compare.run(cfg)
+
+
+def test_result_tables_read_committed_files_as_they_read_run_dirs(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location(
+        "curriculum_results", ROOT / "benchmarks" / "curriculum_results.py"
+    )
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    committed = ROOT / "docs" / "results" / "tasks_round3"
+    runs, old, new = tmp_path / "runs", tmp_path / "old", tmp_path / "new"
+    for name, run_dir in (("curriculum_ant_s0", "ant_s0"), ("cpo_ant_s0", "cpo_ant_s0")):
+        (runs / run_dir).mkdir(parents=True)
+        (runs / run_dir / "summary.json").write_text((committed / f"{name}.json").read_text())
+    old.mkdir()
+    new.mkdir()
+    (new / "curriculum_ant_s0.json").write_text((committed / "curriculum_ant_s0.json").read_text())
+    (new / "cpo_ant_s0.json").write_text((committed / "cpo_ant_s0.json").read_text())
+    # an older round's file of the same run is overridden by the newer directory's
+    stale = json.loads((committed / "cpo_ant_s0.json").read_text())
+    stale["cumulative_violations"] = -1
+    (old / "cpo_ant_s0.json").write_text(json.dumps(stale))
+    tables.main(["--runs", str(runs), "--tasks", "ant", "--seeds", "0"])
+    from_runs = capsys.readouterr().out
+    tables.main(["--results", str(old), str(new), "--tasks", "ant", "--seeds", "0"])
+    assert capsys.readouterr().out == from_runs
+    assert "| 0 | 1000000 | 194809.00 |" in from_runs  # CPO's violations, from the summary
+    with pytest.raises(SystemExit, match="no such directory"):
+        tables.main(["--results", str(tmp_path / "nowhere"), "--tasks", "ant"])
