@@ -181,6 +181,7 @@ CURRICULUM = Schema(
         "mixture.safety_margin": optional(NON_NEGATIVE),  # null: planner.safety_margin
         "mixture.first_choice": one_of("best", "committed"),  # ChoicePlanner(first_choice=)
         "mixture.sequences": one_of("random", "switches"),  # ChoicePlanner(sequences=)
+        "mixture.shield_fallback": one_of("pi_safe", "planner"),  # the shielded evaluation's
         "mixture.hold_steps": integer(minimum=0),  # MixtureActor(hold_steps=)
         "mixture.prior_states": integer(minimum=0),  # Step I states labelled by the model
         "mixture.beta": UNIT,
@@ -487,6 +488,7 @@ ADDED_KEYS = {
     "network.safe_inputs": "task",
     "network.choice_inputs": "task",
     "mixture.sequences": "random",
+    "mixture.shield_fallback": "pi_safe",
 }
 
 

@@ -157,10 +157,16 @@ def run(cfg: DictConfig) -> dict:
     art.save("choice.pt", choice.state_dict())
 
     # the final mixture in the constrained task (these steps count too): acting alone, and
-    # shielded as during training (its action only where predicted safe, else pi_safe's)
+    # shielded (its action only where predicted safe, else pi_safe's; with
+    # shield_fallback=planner pi_safe's too is checked, and Step II's planner acts where it
+    # is not: no unchecked action runs, as in training)
+    safe_fallback = pi_safe
+    if cfg.mixture.shield_fallback == "planner":
+        check = PredictedSafety(model_env, pi_safe, cfg.planner.horizon, cfg.planner.safety_margin)
+        safe_fallback = ShieldedPolicy(pi_safe, safeguard, check)
     shielded = ShieldedPolicy(
         mixture,
-        pi_safe,
+        safe_fallback,
         PredictedSafety(model_env, mixture, cfg.mixture.horizon, cfg.planner.safety_margin),
         fallback_choice=SAFE,
     )
@@ -203,6 +209,9 @@ def run(cfg: DictConfig) -> dict:
         "shielded_eval_violations": sum(shielded_violations),
         "shielded_mixture_return_constrained": shielded_return,
         "shielded_safe_choice_share": shielded_share,
+        # evaluation steps on which the shield's fallback acted, and of those Step II's planner
+        "shielded_fallback_steps": shielded.fallback_calls,
+        "shielded_planner_steps": getattr(safe_fallback, "fallback_calls", 0),
         # the task's own measures (goal reached, distance walked), averaged over episodes
         "mixture_metrics_constrained": mean_measures(task.episode_metrics, rollouts),
         "shielded_mixture_metrics_constrained": mean_measures(

@@ -34,6 +34,19 @@ def test_shielded_policy_falls_back_where_the_action_is_not_safe():
     assert "choice" not in out.keys()  # no fallback_choice: nothing relabelled
 
 
+def test_shields_chain_and_count_where_their_fallback_acted():
+    # push (+1) where safe; else stay (0) where that is safe; else back off (-1.5)
+    stay = ShieldedPolicy(constant(0.0), constant(-1.5), stays_inside)
+    shielded = ShieldedPolicy(constant(1.0), stay, stays_inside)
+    td = TensorDict({"observation": torch.tensor([[-0.5, 0.0], [0.5, 0.0], [1.2, 0.0]])}, [3])
+    out = shielded(td)
+    assert out["action"][:, 0].tolist() == [1.0, 0.0, -1.5]
+    assert out["shield_override"].tolist() == [False, True, True]  # the outer shield's
+    assert (shielded.fallback_calls, stay.fallback_calls) == (2, 1)
+    shielded(td[:1])  # nothing unsafe: no fallback call
+    assert (shielded.fallback_calls, stay.fallback_calls) == (2, 1)
+
+
 def test_shielded_mixture_labels_the_fallback_safe():
     logits = TensorDictModule(
         lambda obs: torch.tensor([5.0, 0.0]).expand(*obs.shape[:-1], 2),

@@ -34,6 +34,7 @@ TINY = [
     "mixture.num_candidates=8",
     "mixture.horizon=4",
     "mixture.sequences=switches",  # every one-switch choice sequence first (off by default)
+    "mixture.shield_fallback=planner",  # the shielded evaluation checks pi_safe too
     "mixture.epochs=2",
     "eval.episodes=1",
 ]
@@ -84,6 +85,9 @@ def test_step2_and_step3_scripts(run_dir):
     assert "[step3_mixture] done" in out
     s3 = json.loads((run_dir / "step3_mixture" / "done.json").read_text())
     assert s3["real_steps"] == 120 and 0.0 <= s3["mixture_safe_choice_share"] <= 1.0
+    # the shield's fallback steps, of which Step II's planner took those pi_safe failed
+    fallback, planner = s3["shielded_fallback_steps"], s3["shielded_planner_steps"]
+    assert 0 <= planner <= fallback <= s3["shielded_eval_steps"]
     rollouts = torch.load(run_dir / "step3_mixture" / "eval_rollouts.pt", weights_only=False)
     assert "choice" in rollouts[0].keys()
 

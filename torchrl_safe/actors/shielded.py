@@ -113,6 +113,10 @@ class ShieldedPolicy(TensorDictModuleBase):
         fallback_choice (int): the choice index of ``fallback`` in a mixture; ``None``
             (default) leaves ``choice_key`` alone.
 
+    ``fallback_calls`` counts the batch elements the fallback acted on. Shields chain: a
+    fallback may itself be a ``ShieldedPolicy`` (say pi_safe, shielded by an MPC planner), so
+    that no action runs unchecked.
+
     Reference: thesis section 4.4.2 (what runs in the real env must be predicted safe).
 
     Examples:
@@ -124,8 +128,8 @@ class ShieldedPolicy(TensorDictModuleBase):
         >>> below_one = lambda td: (td["observation"] + td["action"]).abs().amax(-1) < 1
         >>> shielded = ShieldedPolicy(push, stop, below_one)
         >>> td = shielded(TensorDict({"observation": torch.tensor([[-0.5], [0.5]])}, [2]))
-        >>> td["action"].squeeze(-1), td["shield_override"]
-        (tensor([1., 0.]), tensor([False,  True]))
+        >>> td["action"].squeeze(-1), td["shield_override"], shielded.fallback_calls
+        (tensor([1., 0.]), tensor([False,  True]), 1)
     """
 
     def __init__(
@@ -152,6 +156,7 @@ class ShieldedPolicy(TensorDictModuleBase):
         self.override_key = override_key
         self.choice_key = choice_key
         self.fallback_choice = fallback_choice
+        self.fallback_calls = 0
         self.in_keys = list(dict.fromkeys([*policy.in_keys, *fallback.in_keys]))
         self.out_keys = list(dict.fromkeys([*policy.out_keys, action_key, override_key]))
 
@@ -161,6 +166,7 @@ class ShieldedPolicy(TensorDictModuleBase):
         for key in self.policy.out_keys:
             tensordict.set(key, proposed.get(key))
         if not bool(safe.all()):
+            self.fallback_calls += int((~safe).sum())
             fallback = self.fallback(tensordict.copy()).get(self.action_key)
             action = proposed.get(self.action_key)
             mask = safe.reshape(*safe.shape, *(1,) * (action.dim() - safe.dim()))
