@@ -52,6 +52,10 @@ mixture:
   first_choice: committed
   hold_steps: 3
   prior_states: ${collector.total_frames}
+  # the shielded evaluation checks pi_safe's action too, and Step II's planner acts where it
+  # is predicted unsafe: pi_safe's unchecked actions at the handovers left the shielded
+  # mixture 5 violating steps in 1,032 on seed 2, 0 in 1,198 with this (docs/results.md)
+  shield_fallback: planner
 
 eval:
   episodes: 10
