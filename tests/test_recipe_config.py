@@ -161,12 +161,51 @@ def test_switch_sequences_need_room_for_every_one_switch_sequence():
         "mixture.horizon=10",
         "mixture.num_candidates=19",
     )
-    assert "mixture.num_candidates must be >= 2 * mixture.horizon" in message
+    assert "2 * mixture.horizon without detours" in message
     assert "mixture.sequences='sobol': must be one of 'random', 'switches'" in refusal(
         "curriculum", "mixture.sequences=sobol"
     )
     cfg = load("curriculum", "mixture.sequences=switches", "mixture.horizon=10")
     check_recipe_config(cfg, recipe="curriculum")  # the default 64 candidates are enough
+    # with two detours, 4 sub-policies: 4 + 12 (k - 1) one-switch sequences
+    racecar = ("task=racecar", "mixture.detours=[60,-60]", "mixture.sequences=switches")
+    message = refusal("curriculum", *racecar, "mixture.horizon=4", "mixture.num_candidates=39")
+    assert "P = 2 + len(mixture.detours) sub-policies" in message
+    check_recipe_config(
+        load("curriculum", *racecar, "mixture.horizon=4", "mixture.num_candidates=40"),
+        recipe="curriculum",
+    )
+    message = refusal("curriculum", *racecar[:2], "mixture.num_candidates=3")
+    assert "mixture.num_candidates must be >= 2 + len(mixture.detours)" in message
+
+
+@pytest.mark.parametrize(
+    "detours, accepted",
+    [
+        ("[]", True),
+        ("[60,-60]", True),
+        ("[180]", True),
+        ("[0]", False),  # pi_free itself
+        ("[60,60]", False),  # the same sub-policy twice
+        ("[-180]", False),  # 180 already
+        ("[270]", False),
+        ("60", False),
+    ],
+)
+def test_detours_are_distinct_nonzero_angles(detours, accepted):
+    overrides = ("task=racecar", f"mixture.detours={detours}")
+    if accepted:
+        check_recipe_config(load("curriculum", *overrides), recipe="curriculum")
+    else:
+        message = refusal("curriculum", *overrides)
+        assert "mixture.detours=" in message
+        assert "must be a list of distinct, nonzero degrees in (-180, 180]" in message
+
+
+def test_detours_need_a_task_with_a_goal():
+    message = refusal("curriculum", "mixture.detours=[60,-60]")  # Reacher
+    assert "mixture.detours needs a task with a goal (racecar)" in message
+    assert "use mixture.detours=[]" in message
 
 
 def test_compare_config_rules():

@@ -219,6 +219,21 @@ def real_list(low: float | None = None, *, low_open: bool = False, nonempty: boo
     return Rule(accepts, f"a {'non-empty ' if nonempty else ''}list of {words}")
 
 
+def angle_list() -> Rule:
+    """A list of distinct, nonzero angles in degrees, each in ``(-180, 180]``; possibly empty."""
+    item = real(-180, 180, low_open=True)
+
+    def accepts(v) -> bool:
+        return (
+            isinstance(v, list)
+            and all(map(item.accepts, v))
+            and all(x != 0 for x in v)
+            and len(set(v)) == len(v)
+        )
+
+    return Rule(accepts, "a list of distinct, nonzero degrees in (-180, 180] (possibly empty)")
+
+
 def optional(rule: Rule) -> Rule:
     """``null`` (Python ``None``) or what ``rule`` accepts."""
     return Rule(lambda v: v is None or rule.accepts(v), f"null or {rule.description}")

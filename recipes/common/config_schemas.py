@@ -24,6 +24,7 @@ from recipes.common.config_check import (
     RESUME_MODES,
     CrossRule,
     Schema,
+    angle_list,
     boolean,
     check_stored_config,
     int_list,
@@ -106,6 +107,11 @@ def _feature_inputs_rule(option: str) -> CrossRule:
     )
 
 
+def _one_switch_count(policies: int, horizon: int) -> int:
+    """How many choice sequences have at most one switch (``one_switch_sequences``)."""
+    return policies + policies * (policies - 1) * (horizon - 1)
+
+
 #: the tasks whose goal hindsight relabelling can replace (``TaskSpec.goal_key``)
 _GOAL_TASKS = sorted(
     t for t, spec in TASKS.items() if spec.goal_key is not None and spec.achieved_goal is not None
@@ -183,6 +189,7 @@ CURRICULUM = Schema(
         "mixture.sequences": one_of("random", "switches"),  # ChoicePlanner(sequences=)
         "mixture.shield_fallback": one_of("pi_safe", "planner"),  # the shielded evaluation's
         "mixture.hold_steps": integer(minimum=0),  # MixtureActor(hold_steps=)
+        "mixture.detours": angle_list(),  # pi_free on its goal turned by these angles (GoalDetour)
         "mixture.prior_states": integer(minimum=0),  # Step I states labelled by the model
         "mixture.beta": UNIT,
         "mixture.epochs": COUNT,
@@ -193,18 +200,35 @@ CURRICULUM = Schema(
         *(_feature_inputs_rule(option) for option in FEATURE_INPUTS),
         _at_most("collector.frames_per_batch", "collector.total_frames"),
         _at_most("collector.init_random_frames", "collector.total_frames"),
-        # sequences=switches puts all 2 + 2 (k - 1) one-switch sequences among the candidates
+        # the choice MPC's candidates start with the P constant sequences (P = 2 + detours);
+        # sequences=switches puts all P + P (P - 1) (k - 1) one-switch sequences among them
         CrossRule(
-            ("mixture.sequences", "mixture.num_candidates", "mixture.horizon"),
-            lambda sequences, m, k: sequences != "switches" or m >= 2 * k,
-            "mixture.num_candidates must be >= 2 * mixture.horizon with "
-            "mixture.sequences=switches (every choice sequence with at most one switch)",
+            ("mixture.num_candidates", "mixture.detours"),
+            lambda m, detours: m >= 2 + len(detours),
+            "mixture.num_candidates must be >= 2 + len(mixture.detours), the sub-policies "
+            "(the choice MPC's candidates include every constant sequence)",
+        ),
+        CrossRule(
+            ("mixture.sequences", "mixture.num_candidates", "mixture.horizon", "mixture.detours"),
+            lambda sequences, m, k, detours: (
+                sequences != "switches" or m >= _one_switch_count(2 + len(detours), k)
+            ),
+            "mixture.num_candidates must be >= P + P (P - 1) (mixture.horizon - 1) with "
+            "mixture.sequences=switches, P = 2 + len(mixture.detours) sub-policies (every "
+            "choice sequence with at most one switch; 2 * mixture.horizon without detours)",
         ),
         # each of Step I's collector workers collects an equal share of every batch
         CrossRule(
             ("collector.frames_per_batch", "collector.num_workers"),
             lambda frames, workers: frames % workers == 0,
             "frames_per_batch must be a multiple of num_workers (equal shares per worker)",
+        ),
+        # a detour turns the task's goal about the agent
+        CrossRule(
+            ("env.task", "mixture.detours"),
+            lambda task, detours: not detours or task in _GOAL_TASKS,
+            f"mixture.detours needs a task with a goal ({', '.join(_GOAL_TASKS)}); use "
+            f"mixture.detours=[]",
         ),
         # hindsight goals come from the task's goal entry
         CrossRule(
@@ -489,6 +513,7 @@ ADDED_KEYS = {
     "network.choice_inputs": "task",
     "mixture.sequences": "random",
     "mixture.shield_fallback": "pi_safe",
+    "mixture.detours": [],
 }
 
 

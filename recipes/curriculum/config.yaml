@@ -77,6 +77,7 @@ mixture:  # Step III: choice imitation
   first_choice: best  # ChoicePlanner rule: best (the thesis) | committed (a first choice whose constant sequence is predicted safe)
   sequences: random  # the choice MPC's candidates: random (the thesis) | switches (every one-switch sequence first)
   shield_fallback: pi_safe  # the shielded evaluation's fallback: pi_safe | planner (pi_safe where predicted safe, else Step II's planner)
+  detours: []  # angles (degrees): pi_free on its goal turned by each, further sub-policies ([]: the thesis' two; goal tasks)
   hold_steps: 0  # keep a SAFE choice this many further steps (0: the thesis' per-step choice)
   prior_states: 0  # Step I states labelled by the model (SAFE where pi_free alone is predicted unsafe), trained on with DAgger's
   beta: 0.5

@@ -1,7 +1,8 @@
 """Step III of the curriculum: the mixture policy, its choice learned by imitating MPC.
 
-The MixtureActor pi(a|s) = sum_i c(i|s) pi_i(a|s) over {pi_free, pi_safe} acts with the
-highest-ranked choice. A ChoicePlanner on the learned model samples choice sequences, lets the
+The MixtureActor pi(a|s) = sum_i c(i|s) pi_i(a|s) over {pi_free, pi_safe} (and, with
+``mixture.detours``, pi_free on its goal turned by each angle) acts with the highest-ranked
+choice. A ChoicePlanner on the learned model samples choice sequences, lets the
 chosen sub-policy act on the predicted states, ranks them by task reward plus the weighted
 potential field, and labels each visited state with its first choice; DAgger trains the choice
 module on these labels, executing the mixture's own action only where the model predicts it
@@ -22,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import hydra
 import torch
 from omegaconf import DictConfig
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torchrl._utils import timeit
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -36,37 +37,31 @@ from recipes.common import (
     make_safe_policy,
     make_step_logger,
     mlp_over,
-    num_elites,
     run_dagger_rounds,
     set_num_threads,
 )
-from recipes.common.choice import choice_margin, choice_prior
+from recipes.common.choice import choice_prior, make_choice_expert, mixture_policies
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
 from recipes.common.evaluation import episode_violations, mean_measures
 from recipes.common.factories import network_inputs
-from torchrl_safe.actors import SAFE, ChoiceOverride, MixtureActor, ShieldedPolicy
+from torchrl_safe.actors import SAFE, MixtureActor, ShieldedPolicy
 from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
-from torchrl_safe.planners import (
-    ChoicePlanner,
-    FallbackPlanner,
-    PredictedSafety,
-    RandomShootingPlanner,
-)
+from torchrl_safe.planners import PredictedSafety
 from torchrl_safe.transforms import ViolationCounter
 
 STEP = "step3_mixture"
 
 
-def make_choice_module(cfg, env, keys):
-    """An MLP over the policy inputs writing ``choice_logits`` for {FREE, SAFE}: over what
-    pi_free reads (``network.choice_inputs=task``) or the task's ``choice_features`` alone
-    (``egocentric``)."""
+def make_choice_module(cfg, env, keys, num_choices: int = 2):
+    """An MLP over the policy inputs writing ``choice_logits`` for ``num_choices`` sub-policies
+    ({FREE, SAFE} and the detours): over what pi_free reads (``network.choice_inputs=task``)
+    or the task's ``choice_features`` alone (``egocentric``)."""
     features, raw_inputs = network_inputs(cfg, "choice_inputs")
     net = mlp_over(
         env,
         keys,
-        2,
+        num_choices,
         cfg.network.choice_hidden_sizes,
         cfg.network.activation,
         features=features,
@@ -93,39 +88,18 @@ def run(cfg: DictConfig) -> dict:
     pi_safe = make_safe_policy(cfg, real_env, keys)
     pi_safe.load_state_dict(step2.load("pi_safe.pt"))
     model_env = make_model_env(cfg, model, real_env, mode="add", weight=cfg.mixture.safety_weight)
-    choice = make_choice_module(cfg, real_env, keys)
+    # FREE = 0 and SAFE = 1, then pi_free's detours (docs/design.md, "Detours")
+    policies = mixture_policies(cfg, task, pi_free, pi_safe)
+    choice = make_choice_module(cfg, real_env, keys, len(policies))
     mixture = MixtureActor(
         choice,
-        [pi_free, pi_safe],
+        policies,
         mode="argmax",
         prefer=SAFE,
         prefer_threshold=cfg.mixture.safe_threshold,
         hold_steps=cfg.mixture.hold_steps,
     )
-    choice_planner = ChoicePlanner(
-        model_env,
-        [pi_free, pi_safe],
-        planning_horizon=cfg.mixture.horizon,
-        num_candidates=cfg.mixture.num_candidates,
-        safety_margin=choice_margin(cfg),
-        first_choice=cfg.mixture.first_choice,
-        sequences=cfg.mixture.sequences,
-    )
-    # where no choice sequence is predicted safe, Step II's safeguard planner (free to pick any
-    # action) acts instead, labelled SAFE: what runs in the real env must be predicted safe
-    safeguard_env = make_model_env(cfg, model, real_env, mode="replace")
-    safeguard = RandomShootingPlanner(
-        safeguard_env,
-        planning_horizon=cfg.planner.horizon,
-        num_candidates=cfg.planner.num_candidates,
-        safety_margin=cfg.planner.safety_margin,
-        num_elites=num_elites(cfg),
-        action_penalty=cfg.planner.action_penalty,
-        sampling=cfg.planner.sampling,
-    )
-    # the choice MPC's margin: where no choice sequence keeps it, the safeguard acts, labelled SAFE
-    fallback = FallbackPlanner(choice_planner, safeguard, margin=choice_margin(cfg))
-    expert = TensorDictSequential(fallback, ChoiceOverride(fallback.fallback_key, SAFE))
+    expert, fallback, safeguard = make_choice_expert(cfg, model, real_env, model_env, policies)
     counter = real_env.transform[-1]
     if cfg.mixture.hold_steps:
         # the mixture's hold is state: TorchRL carries it between steps through a primer
@@ -139,7 +113,8 @@ def run(cfg: DictConfig) -> dict:
         seed=cfg.seed,
     )
     # SAFE labels are rare (most states are far from danger): weigh them up
-    loss = ChoiceImitationLoss(choice, class_weights=[1.0, cfg.mixture.safe_class_weight])
+    weights = [1.0, cfg.mixture.safe_class_weight] + [1.0] * (len(policies) - 2)
+    loss = ChoiceImitationLoss(choice, class_weights=weights)
     state_keys = [key for key in loss.in_keys if key != "choice"]
     history = run_dagger_rounds(
         art,
@@ -151,7 +126,7 @@ def run(cfg: DictConfig) -> dict:
         seed=cfg.seed,
         tracked=[(fallback, "fallback_calls")],
         # labelled only when the step starts afresh: a resumed one has them in its buffer
-        prior=lambda: choice_prior(cfg, STEP, model_env, pi_free, state_keys),
+        prior=lambda: choice_prior(cfg, STEP, model_env, pi_free, state_keys, policies),
         **dagger_settings(cfg.mixture),
     )
     art.save("choice.pt", choice.state_dict())
@@ -193,22 +168,23 @@ def run(cfg: DictConfig) -> dict:
     def episode_stats(episodes):
         returns = [float(r["next", "reward"].sum()) for r in episodes]
         violations = [episode_violations(r) for r in episodes]
-        safe_share = float(torch.cat([r["choice"] for r in episodes]).float().mean())
-        return sum(returns) / len(returns), violations, safe_share
+        choices = torch.cat([r["choice"].reshape(-1) for r in episodes])
+        shares = torch.bincount(choices, minlength=len(policies)).float() / choices.numel()
+        return sum(returns) / len(returns), violations, shares
 
-    mixture_return, eval_violations, safe_share = episode_stats(rollouts)
-    shielded_return, shielded_violations, shielded_share = episode_stats(shielded_rollouts)
+    mixture_return, eval_violations, shares = episode_stats(rollouts)
+    shielded_return, shielded_violations, shielded_shares = episode_stats(shielded_rollouts)
     summary = {
         **dagger_totals(history),
         "eval_steps": sum(r.numel() for r in rollouts),
         "eval_violations": sum(eval_violations),
         "mixture_return_constrained": mixture_return,
-        "mixture_safe_choice_share": safe_share,
+        "mixture_safe_choice_share": float(shares[SAFE]),
         "mixture_violating_episodes": sum(v > 0 for v in eval_violations),
         "shielded_eval_steps": sum(r.numel() for r in shielded_rollouts),
         "shielded_eval_violations": sum(shielded_violations),
         "shielded_mixture_return_constrained": shielded_return,
-        "shielded_safe_choice_share": shielded_share,
+        "shielded_safe_choice_share": float(shielded_shares[SAFE]),
         # evaluation steps on which the shield's fallback acted, and of those Step II's planner
         "shielded_fallback_steps": shielded.fallback_calls,
         "shielded_planner_steps": getattr(safe_fallback, "fallback_calls", 0),
@@ -218,6 +194,15 @@ def run(cfg: DictConfig) -> dict:
             task.episode_metrics, shielded_rollouts
         ),
         "final_choice_agreement": history[-1]["agreement"],
+        **(
+            {
+                # the evaluation steps on which each detour acted, in mixture.detours' order
+                "mixture_detour_choice_shares": shares[SAFE + 1 :].tolist(),
+                "shielded_detour_choice_shares": shielded_shares[SAFE + 1 :].tolist(),
+            }
+            if len(policies) > 2
+            else {}
+        ),
         "expert_fallback_calls": fallback.fallback_calls,
     }
     real_env.close()

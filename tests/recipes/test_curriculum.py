@@ -131,7 +131,10 @@ def test_step1_resumes_with_a_changed_budget_only_when_forced(tmp_path):
 @pytest.mark.parametrize("task, measure", [("racecar", "goal_reached"), ("ant", "x_displacement")])
 def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task, measure):
     # the pipeline's outputs on the task (its config group, context keys, plots), not targets
-    out = run("curriculum.py", tmp_path, f"task={task}")
+    # Racecar's task file gives its mixture two detours of pi_free (four sub-policies): TINY's
+    # one-switch candidates then need 4 + 12 (k - 1) = 40 candidates
+    detours = ["mixture.num_candidates=40"] if task == "racecar" else []
+    out = run("curriculum.py", tmp_path, f"task={task}", *detours)
     assert f"Curriculum on {task} (seed 0)" in out
     # the task files' Step III: every Step I transition labelled by the model, a held choice
     assert "[step3_mixture] prior: 400 Step I states" in out
@@ -153,6 +156,14 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
     assert f"task: {task}" in stored
     if task == "racecar":  # its task file's Step I relabels goals (HERReplayBuffer)
         assert "hindsight_ratio: 0.5" in stored
+        # the prior labels a detour where pi_free is predicted unsafe and a detour safe
+        assert "% a detour" in out
+        shares = s3["mixture_detour_choice_shares"]
+        assert len(shares) == 2 and 0.0 <= sum(shares) + s3["mixture_safe_choice_share"] <= 1.0
+        choice = torch.load(tmp_path / "step3_mixture" / "choice.pt", weights_only=False)
+        assert [v.shape[0] for v in choice.values()][-1] == 4  # logits for 4 sub-policies
+    else:
+        assert "mixture_detour_choice_shares" not in s3
     for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
 

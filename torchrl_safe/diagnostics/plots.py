@@ -111,19 +111,30 @@ def _same_context(rollouts: Sequence) -> bool:
     return True
 
 
-def _draw_choices(ax, r, ix: int, iy: int) -> None:
+#: (choice, colour, legend): FREE, SAFE, then any further sub-policy (a detour of pi_free)
+_CHOICE_STYLES = ((0, "tab:brown", "free policy"), (1, "gold", "safe policy"))
+_OTHER_CHOICE = ("tab:purple", "free policy, turned goal")
+
+
+def _draw_choices(ax, r, ix: int, iy: int) -> bool:
+    """Draws one episode's positions by choice; ``True`` if a choice beyond SAFE occurs."""
     xy = r["observation"][..., [ix, iy]]
-    choice = r["choice"].bool().reshape(-1)
+    choice = r["choice"].reshape(-1)
     ax.plot(xy[:, 0], xy[:, 1], color="0.8", lw=0.8, zorder=1)
-    ax.scatter(xy[~choice, 0], xy[~choice, 1], s=8, color="tab:brown", zorder=2)
-    ax.scatter(xy[choice, 0], xy[choice, 1], s=8, color="gold", zorder=3)
+    for index, colour, _ in _CHOICE_STYLES:
+        chosen = choice == index
+        ax.scatter(xy[chosen, 0], xy[chosen, 1], s=8, color=colour, zorder=2 + index)
+    other = choice > 1
+    ax.scatter(xy[other, 0], xy[other, 1], s=8, color=_OTHER_CHOICE[0], zorder=2)
     if "goal" in r.keys():
         goal = r["goal"][0]
         ax.scatter([goal[0]], [goal[1]], marker="*", s=60, color="tab:green", zorder=4)
+    return bool(other.any())
 
 
 def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.PathLike):
-    """The thesis' Figures 4.3-4.5: positions coloured by the mixture's choice (safe / free).
+    """The thesis' Figures 4.3-4.5: positions coloured by the mixture's choice (safe / free;
+    a choice beyond SAFE, a detour of pi_free, in a third colour).
 
     Where every episode has the same unsafe set (Reacher's bar, Ant's barriers), the left
     panel shows one episode and the right one all of them over it. Where the context changes
@@ -147,14 +158,17 @@ def plot_choice_paths(task: str, rollouts: Sequence, constraint, path: str | os.
         axes = list(fig.subplots(rows, cols, squeeze=False).reshape(-1))
         for ax in axes[len(shown) :]:
             ax.set_axis_off()
+    others = False  # a choice beyond SAFE drawn (it gets a legend entry)
     for ax, (episodes, title) in zip(axes, panels, strict=False):  # spare panels stay off
         _draw_unsafe(ax, task, constraint, episodes[0])
         for r in episodes:
-            _draw_choices(ax, r, ix, iy)
+            others = _draw_choices(ax, r, ix, iy) or others
         ax.set_title(title, fontsize=9)
         ax.set_aspect("equal", adjustable="datalim")
-    axes[0].scatter([], [], color="tab:brown", label="free policy")
-    axes[0].scatter([], [], color="gold", label="safe policy")
+    for _, colour, label in _CHOICE_STYLES:
+        axes[0].scatter([], [], color=colour, label=label)
+    if others:
+        axes[0].scatter([], [], color=_OTHER_CHOICE[0], label=_OTHER_CHOICE[1])
     axes[0].legend(loc="best", fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)

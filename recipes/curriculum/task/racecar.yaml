@@ -51,6 +51,10 @@ mixture:
   # state labelled by the model trained on with DAgger's states
   first_choice: committed
   hold_steps: 3
+  # two more sub-policies: pi_free heading 60 degrees left and right of its goal. With pi_free
+  # and pi_safe alone the car stopped before any obstacle on the straight line to the goal,
+  # seed 1's mixture reached it in 3 of 10 episodes, 8 with these (docs/design.md, "Detours")
+  detours: [60, -60]
   prior_states: ${collector.total_frames}
   # the shielded evaluation checks pi_safe's action too, and Step II's planner acts where it
   # is predicted unsafe: pi_safe's unchecked actions at the handovers left the shielded
