@@ -61,9 +61,9 @@ from recipes.common import (
     set_num_threads,
     task_features,
 )
+from recipes.common.choice import make_choice_module
 from recipes.common.config_schemas import check_recipe_config
 from recipes.common.evaluation import episode_violations
-from recipes.curriculum.step3_mixture import make_choice_module
 from torchrl_safe.actors import MixtureActor
 from torchrl_safe.diagnostics import plot_choice_paths, plot_curves, plot_violating_path
 from torchrl_safe.envs import get_task, make_constraint

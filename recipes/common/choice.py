@@ -6,9 +6,10 @@ from __future__ import annotations
 import torch
 from omegaconf import DictConfig
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from recipes.common.factories import mlp_over, network_inputs
 from recipes.common.model_env import make_model_env, step1_states
 from recipes.common.safeguard import num_elites
 from torchrl_safe.actors import FREE, SAFE, ChoiceOverride, GoalDetour
@@ -19,7 +20,13 @@ from torchrl_safe.planners import (
     RandomShootingPlanner,
 )
 
-__all__ = ["choice_margin", "choice_prior", "make_choice_expert", "mixture_policies"]
+__all__ = [
+    "choice_margin",
+    "choice_prior",
+    "make_choice_expert",
+    "make_choice_module",
+    "mixture_policies",
+]
 
 
 def choice_margin(cfg: DictConfig) -> float:
@@ -40,6 +47,26 @@ def mixture_policies(cfg: DictConfig, task, pi_free, pi_safe) -> list:
         for angle in cfg.mixture.detours
     ]
     return [pi_free, pi_safe, *detours]
+
+
+def make_choice_module(cfg, env, keys, num_choices: int = 2):
+    """An MLP over the policy inputs writing ``choice_logits`` for ``num_choices`` sub-policies
+    ({FREE, SAFE} and the detours): over what pi_free reads (``network.choice_inputs=task``)
+    or the task's ``choice_features`` alone (``egocentric``)."""
+    features, raw_inputs = network_inputs(cfg, "choice_inputs")
+    net = mlp_over(
+        env,
+        keys,
+        num_choices,
+        cfg.network.choice_hidden_sizes,
+        cfg.network.activation,
+        features=features,
+        raw_inputs=raw_inputs,
+    )
+    module = TensorDictModule(net, in_keys=keys, out_keys=["choice_logits"])
+    with torch.no_grad():
+        module(env.fake_tensordict())  # initialise the lazy first layer
+    return module
 
 
 def make_choice_expert(cfg: DictConfig, model, real_env, model_env, policies):

@@ -191,6 +191,9 @@ CURRICULUM = Schema(
         "mixture.hold_steps": integer(minimum=0),  # MixtureActor(hold_steps=)
         "mixture.detours": angle_list(),  # pi_free on its goal turned by these angles (GoalDetour)
         "mixture.prior_states": integer(minimum=0),  # Step I states labelled by the model
+        "mixture.handover_states": integer(minimum=0),  # pi_safe's imagined handovers, labelled
+        "mixture.handover_horizon": COUNT,  # pi_safe's steps after each imagined handover
+        "mixture.handover_rounds": COUNT,  # DAgger rounds of those, in the learned model
         "mixture.beta": UNIT,
         "mixture.epochs": COUNT,
         "eval.checkpoint_every": COUNT,
@@ -514,6 +517,9 @@ ADDED_KEYS = {
     "mixture.sequences": "random",
     "mixture.shield_fallback": "pi_safe",
     "mixture.detours": [],
+    "mixture.handover_states": 0,
+    "mixture.handover_horizon": 20,
+    "mixture.handover_rounds": 2,
 }
 
 

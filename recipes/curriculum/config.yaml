@@ -80,6 +80,9 @@ mixture:  # Step III: choice imitation
   detours: []  # angles (degrees): pi_free on its goal turned by each, further sub-policies ([]: the thesis' two; goal tasks)
   hold_steps: 0  # keep a SAFE choice this many further steps (0: the thesis' per-step choice)
   prior_states: 0  # Step I states labelled by the model (SAFE where pi_free alone is predicted unsafe), trained on with DAgger's
+  handover_states: 0  # pi_safe fine-tuned first on about this many imagined handovers, labelled by Step II's expert (0: the thesis)
+  handover_horizon: 20  # pi_safe's steps after each imagined handover
+  handover_rounds: 2  # DAgger rounds of those in the learned model (each labels handover_states)
   beta: 0.5
   epochs: 20
 

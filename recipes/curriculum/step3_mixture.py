@@ -23,7 +23,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 import hydra
 import torch
 from omegaconf import DictConfig
-from tensordict.nn import TensorDictModule
 from torchrl._utils import timeit
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -36,14 +35,18 @@ from recipes.common import (
     make_model_env,
     make_safe_policy,
     make_step_logger,
-    mlp_over,
     run_dagger_rounds,
     set_num_threads,
 )
-from recipes.common.choice import choice_prior, make_choice_expert, mixture_policies
+from recipes.common.choice import (
+    choice_prior,
+    make_choice_expert,
+    make_choice_module,
+    mixture_policies,
+)
 from recipes.common.config_schemas import CURRICULUM_STEPS, check_recipe_config
-from recipes.common.evaluation import episode_violations, mean_measures
-from recipes.common.factories import network_inputs
+from recipes.common.evaluation import episode_violations, evaluate_policy, mean_measures
+from recipes.common.handover import refine_pi_safe
 from torchrl_safe.actors import SAFE, MixtureActor, ShieldedPolicy
 from torchrl_safe.envs import make_env
 from torchrl_safe.imitation import ChoiceImitationLoss, DAggerPolicy
@@ -51,26 +54,6 @@ from torchrl_safe.planners import PredictedSafety
 from torchrl_safe.transforms import ViolationCounter
 
 STEP = "step3_mixture"
-
-
-def make_choice_module(cfg, env, keys, num_choices: int = 2):
-    """An MLP over the policy inputs writing ``choice_logits`` for ``num_choices`` sub-policies
-    ({FREE, SAFE} and the detours): over what pi_free reads (``network.choice_inputs=task``)
-    or the task's ``choice_features`` alone (``egocentric``)."""
-    features, raw_inputs = network_inputs(cfg, "choice_inputs")
-    net = mlp_over(
-        env,
-        keys,
-        num_choices,
-        cfg.network.choice_hidden_sizes,
-        cfg.network.activation,
-        features=features,
-        raw_inputs=raw_inputs,
-    )
-    module = TensorDictModule(net, in_keys=keys, out_keys=["choice_logits"])
-    with torch.no_grad():
-        module(env.fake_tensordict())  # initialise the lazy first layer
-    return module
 
 
 def run(cfg: DictConfig) -> dict:
@@ -90,6 +73,9 @@ def run(cfg: DictConfig) -> dict:
     model_env = make_model_env(cfg, model, real_env, mode="add", weight=cfg.mixture.safety_weight)
     # FREE = 0 and SAFE = 1, then pi_free's detours (docs/design.md, "Detours")
     policies = mixture_policies(cfg, task, pi_free, pi_safe)
+    # with mixture.handover_states: pi_safe fine-tuned on imagined handovers first, while its
+    # weights can still train (the mixture freezes its sub-policies; docs/design.md)
+    handover = refine_pi_safe(cfg, art, model, real_env, pi_free, pi_safe, policies, keys)
     choice = make_choice_module(cfg, real_env, keys, len(policies))
     mixture = MixtureActor(
         choice,
@@ -160,6 +146,18 @@ def run(cfg: DictConfig) -> dict:
             for _ in range(cfg.eval.episodes)
         ]
         eval_env.close()
+        refined = {}
+        if handover:
+            # the fine-tuned pi_safe alone, on Step II's evaluation episodes
+            safe_env = make_env(cfg.env.task, constrained=True, seed=cfg.seed + 20_000)
+            result = evaluate_policy(safe_env, pi_safe, cfg.eval.episodes, task.max_episode_steps)
+            safe_env.close()
+            refined = {
+                "handover_labels": handover["handover_labels"],
+                "refined_pi_safe_eval_steps": int(result["length"] * cfg.eval.episodes),
+                "refined_pi_safe_eval_violations": result["violations"] * cfg.eval.episodes,
+                "refined_pi_safe_return_constrained": result["return"],
+            }
     keep = ["observation", *task.context_keys, "choice", ("next", "reward"), ("next", "cost")]
     keep.append(("next", "episode_violations"))
     art.save("eval_rollouts.pt", [r.select(*keep) for r in rollouts])
@@ -204,6 +202,7 @@ def run(cfg: DictConfig) -> dict:
             else {}
         ),
         "expert_fallback_calls": fallback.fallback_calls,
+        **refined,
     }
     real_env.close()
     return finish_step(art, logger, summary, summary["real_steps"])

@@ -134,7 +134,10 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
     # Racecar's task file gives its mixture two detours of pi_free (four sub-policies): TINY's
     # one-switch candidates then need 4 + 12 (k - 1) = 40 candidates
     detours = ["mixture.num_candidates=40"] if task == "racecar" else []
-    out = run("curriculum.py", tmp_path, f"task={task}", *detours)
+    # pi_safe fine-tuned on imagined handovers before the choice (off by default)
+    handover = ["mixture.handover_states=20", "mixture.handover_horizon=3"]
+    extra = [*detours, *handover] if task == "racecar" else []
+    out = run("curriculum.py", tmp_path, f"task={task}", *extra)
     assert f"Curriculum on {task} (seed 0)" in out
     # the task files' Step III: every Step I transition labelled by the model, a held choice
     assert "[step3_mixture] prior: 400 Step I states" in out
@@ -159,11 +162,18 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
         # the prior labels a detour where pi_free is predicted unsafe and a detour safe
         assert "% a detour" in out
         shares = s3["mixture_detour_choice_shares"]
-        assert len(shares) == 2 and 0.0 <= sum(shares) + s3["mixture_safe_choice_share"] <= 1.0
+        assert len(shares) == 2 and 0.0 <= sum(shares) + s3["mixture_safe_choice_share"] <= 1.0 + 1e-6
         choice = torch.load(tmp_path / "step3_mixture" / "choice.pt", weights_only=False)
         assert [v.shape[0] for v in choice.values()][-1] == 4  # logits for 4 sub-policies
+        # 2 rounds of 5 starts, each its handover and up to 3 of pi_safe's states
+        assert "[step3_mixture] handover round 1:" in out
+        assert 0 < s3["handover_labels"] <= 2 * 5 * 4
+        assert s3["refined_pi_safe_eval_steps"] > 0 and "refined_pi_safe_eval_violations" in s3
+        tuned = torch.load(tmp_path / "step3_mixture" / "pi_safe.pt", weights_only=False)
+        before = torch.load(tmp_path / "step2_safeguard" / "pi_safe.pt", weights_only=False)
+        assert any(not torch.equal(tuned[k], before[k]) for k in before)
     else:
-        assert "mixture_detour_choice_shares" not in s3
+        assert "mixture_detour_choice_shares" not in s3 and "handover_labels" not in s3
     for name in ("return_vs_steps.png", "violations_vs_steps.png", "choice_paths.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
 

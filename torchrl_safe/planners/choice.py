@@ -198,6 +198,11 @@ class ChoicePlanner(MPCPlannerBase):
                     f"got {num_candidates}."
                 )
         self.sequences = sequences
+        if sequences == "switches":
+            # the set depends on P and k only: built once, not on every planning call
+            # (non-persistent, so state dicts stay as they were; moved by .to() with the module)
+            switches = one_switch_sequences(len(policies), self.planning_horizon)
+            self.register_buffer("_switches", switches, persistent=False)
         self.choice_key = choice_key
         set_rollout_keys(
             self,
@@ -221,7 +226,7 @@ class ChoicePlanner(MPCPlannerBase):
         p, m, k = len(self.policies), self.num_candidates, self.planning_horizon
         choices = torch.randint(p, (*batch, m, k), device=device)
         if self.sequences == "switches":
-            fixed = one_switch_sequences(p, k, device)  # the constants first, as below
+            fixed = self._switches.to(device)  # the constants first, as below
             choices[..., : fixed.shape[0], :] = fixed
         elif self.include_constant:
             constant = torch.arange(p, device=device).unsqueeze(-1).expand(p, k)

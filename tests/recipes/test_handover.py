@@ -1,0 +1,89 @@
+"""Step III's imagined handovers: the states, their determinism and the config's refusals."""
+
+import pytest
+import torch
+
+from recipes.common import compose_recipe_config
+from recipes.common.factories import make_dynamics_model
+from recipes.common.handover import handover_states
+from recipes.common.model_env import make_model_env, make_safe_policy, policy_keys
+from torchrl_safe.envs import get_task, make_env
+
+
+@pytest.fixture(scope="module")
+def setting():
+    torch.manual_seed(0)
+    cfg = compose_recipe_config("curriculum", ["task=racecar"])
+    env = make_env("racecar", constrained=True, seed=0)
+    keys = policy_keys(get_task("racecar"))
+    model = make_dynamics_model(env, [16], 1, "relu").eval()
+    model_env = make_model_env(cfg, model, env)
+    driver = make_safe_policy(cfg, env, keys)
+    pi_safe = make_safe_policy(cfg, env, keys)
+    starts = env.rollout(6, break_when_any_done=False).select(*keys)
+    yield model_env, driver, pi_safe, starts, keys
+    env.close()
+
+
+def states(setting, *, delay, horizon, seed=0, drivers=1):
+    model_env, driver, pi_safe, starts, keys = setting
+    with torch.no_grad():
+        return handover_states(
+            model_env,
+            [driver] * drivers,
+            pi_safe,
+            starts,
+            keys,
+            delay=delay,
+            horizon=horizon,
+            generator=torch.Generator().manual_seed(seed),
+        )
+
+
+def test_without_delay_the_starts_come_first_then_pi_safe_states(setting):
+    _, _, _, starts, keys = setting
+    out = states(setting, delay=0, horizon=3)
+    assert set(out.keys()) == set(keys)
+    assert out.batch_size == torch.Size([6 + 6 * 3])  # a random model predicts no termination
+    # the handover states are the starts themselves; the model moved the rest
+    assert (out[:6]["observation"] == starts["observation"]).all()
+    assert not (out[6:12]["observation"] == starts["observation"]).all()
+
+
+def test_a_delay_moves_the_handovers_and_keeps_their_number(setting):
+    _, _, _, starts, _ = setting
+    out = states(setting, delay=4, horizon=2, drivers=2)
+    assert out.numel() == 6 + 6 * 2
+    moved = (out[:6]["observation"] != starts["observation"]).any(-1)
+    assert moved.any()  # some handovers came after a driven stretch (uniform delays 0..4)
+    # the context (the episode's obstacles and goal) is carried, not predicted
+    assert (out[:6]["obstacles"] == starts["obstacles"]).all()
+
+
+def test_the_same_generator_seed_gives_the_same_states(setting):
+    first = states(setting, delay=4, horizon=2, seed=3)
+    again = states(setting, delay=4, horizon=2, seed=3)
+    assert (first == again).all()
+
+
+def test_inputs_are_untouched(setting):
+    _, _, _, starts, _ = setting
+    before = starts.clone()
+    states(setting, delay=3, horizon=2)
+    assert (starts == before).all()
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("mixture.handover_states=-1", "mixture.handover_states"),
+        ("mixture.handover_horizon=0", "mixture.handover_horizon"),
+        ("mixture.handover_rounds=0", "mixture.handover_rounds"),
+    ],
+)
+def test_bad_handover_options_are_refused_by_name(override, message):
+    from recipes.common import check_recipe_config
+
+    cfg = compose_recipe_config("curriculum", ["task=racecar", override])
+    with pytest.raises(ValueError, match=message):
+        check_recipe_config(cfg, recipe="curriculum")
