@@ -162,7 +162,8 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
         # the prior labels a detour where pi_free is predicted unsafe and a detour safe
         assert "% a detour" in out
         shares = s3["mixture_detour_choice_shares"]
-        assert len(shares) == 2 and 0.0 <= sum(shares) + s3["mixture_safe_choice_share"] <= 1.0 + 1e-6
+        assert len(shares) == 2
+        assert 0.0 <= sum(shares) + s3["mixture_safe_choice_share"] <= 1.0 + 1e-6
         choice = torch.load(tmp_path / "step3_mixture" / "choice.pt", weights_only=False)
         assert [v.shape[0] for v in choice.values()][-1] == 4  # logits for 4 sub-policies
         # 2 rounds of 5 starts, each its handover and up to 3 of pi_safe's states
