@@ -108,7 +108,11 @@ def main(argv=None):
     keys = policy_keys(task)
     pi_free, _, step1 = load_step1(cfg, env)
     pi_safe = make_safe_policy(cfg, env, keys)
-    pi_safe.load_state_dict(torch.load(args.run / "step2_safeguard" / "pi_safe.pt"))
+    # the mixture's pi_safe: Step III's fine-tuned one (mixture.handover_states), else Step II's
+    tuned = args.run / "step3_mixture" / "pi_safe.pt"
+    pi_safe.load_state_dict(
+        torch.load(tuned if tuned.exists() else args.run / "step2_safeguard" / "pi_safe.pt")
+    )
     policies = mixture_policies(cfg, task, pi_free, pi_safe)
     choice = make_choice_module(cfg, env, keys, len(policies))
     choice.load_state_dict(torch.load(args.run / "step3_mixture" / "choice.pt"))

@@ -183,6 +183,7 @@ CURRICULUM = Schema(
         "mixture.horizon": COUNT,
         "mixture.safety_weight": NON_NEGATIVE,
         "mixture.safe_class_weight": POSITIVE,
+        "mixture.detour_class_weight": POSITIVE,  # each detour's labels in the choice loss
         "mixture.safe_threshold": real(0, 1, low_open=True, high_open=True),
         "mixture.safety_margin": optional(NON_NEGATIVE),  # null: planner.safety_margin
         "mixture.first_choice": one_of("best", "committed"),  # ChoicePlanner(first_choice=)
@@ -517,6 +518,7 @@ ADDED_KEYS = {
     "mixture.sequences": "random",
     "mixture.shield_fallback": "pi_safe",
     "mixture.detours": [],
+    "mixture.detour_class_weight": 1.0,
     "mixture.handover_states": 0,
     "mixture.handover_horizon": 20,
     "mixture.handover_rounds": 2,

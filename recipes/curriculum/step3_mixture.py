@@ -98,8 +98,10 @@ def run(cfg: DictConfig) -> dict:
         label_keys=["choice"],
         seed=cfg.seed,
     )
-    # SAFE labels are rare (most states are far from danger): weigh them up
-    weights = [1.0, cfg.mixture.safe_class_weight] + [1.0] * (len(policies) - 2)
+    # SAFE labels are rare (most states are far from danger): weigh them up; the detours'
+    # labels (at the obstacles, where pi_free alone is predicted unsafe) are rare too
+    detours = [cfg.mixture.detour_class_weight] * (len(policies) - 2)
+    weights = [1.0, cfg.mixture.safe_class_weight, *detours]
     loss = ChoiceImitationLoss(choice, class_weights=weights)
     state_keys = [key for key in loss.in_keys if key != "choice"]
     history = run_dagger_rounds(

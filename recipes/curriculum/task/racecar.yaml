@@ -55,6 +55,13 @@ mixture:
   # and pi_safe alone the car stopped before any obstacle on the straight line to the goal,
   # seed 1's mixture reached it in 3 of 10 episodes, 8 with these (docs/design.md, "Detours")
   detours: [60, -60]
+  # pi_safe fine-tuned first on imagined handovers from pi_free and the detours, up to 10
+  # steps late: at 1.3 m/s it kept its throttle open where Step II's expert braked; with
+  # this, seeds 1-2's mixture alone had 37 violating steps in 5,352 (held-out and recipe
+  # episodes), 55 in 5,203 without (docs/design.md, "Handover labels")
+  handover_states: 3000
+  handover_horizon: 40
+  handover_rounds: 3
   prior_states: ${collector.total_frames}
   # the shielded evaluation checks pi_safe's action too, and Step II's planner acts where it
   # is predicted unsafe: pi_safe's unchecked actions at the handovers left the shielded
