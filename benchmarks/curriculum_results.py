@@ -154,6 +154,8 @@ def curriculum_table(source, seeds, task: str = "reacher") -> None:
                 "normalised": s["mixture_normalised_return"],
                 "SAFE share": s3["mixture_safe_choice_share"],
                 "pi_safe eval viol.": s2["eval_violations"],
+                # pi_safe fine-tuned on imagined handovers in Step III (mixture.handover_states)
+                "tuned pi_safe eval viol.": s3.get("refined_pi_safe_eval_violations"),
                 "mixture eval viol.": s3["eval_violations"],
                 "shielded eval viol.": s3.get("shielded_eval_violations"),
                 **task_columns(s1, s2, s3),

@@ -6,8 +6,10 @@ choice. A ChoicePlanner on the learned model samples choice sequences, lets the
 chosen sub-policy act on the predicted states, ranks them by task reward plus the weighted
 potential field, and labels each visited state with its first choice; DAgger trains the choice
 module on these labels, executing the mixture's own action only where the model predicts it
-(followed by the mixture) stays safe (thesis Algorithm 3, lines 15-26). Artifacts in
-``<run_dir>/step3_mixture/``: choice.pt, dagger_history.json, eval_rollouts.pt, done.json.
+(followed by the mixture) stays safe (thesis Algorithm 3, lines 15-26). With
+``mixture.handover_states``, pi_safe is first fine-tuned on imagined handovers
+(``recipes/common/handover.py``). Artifacts in ``<run_dir>/step3_mixture/``: choice.pt,
+dagger_history.json, eval_rollouts.pt, done.json (and pi_safe.pt, handover.json).
 
     python recipes/curriculum/step3_mixture.py [overrides]
 """
@@ -75,7 +77,8 @@ def run(cfg: DictConfig) -> dict:
     policies = mixture_policies(cfg, task, pi_free, pi_safe)
     # with mixture.handover_states: pi_safe fine-tuned on imagined handovers first, while its
     # weights can still train (the mixture freezes its sub-policies; docs/design.md)
-    handover = refine_pi_safe(cfg, art, model, real_env, pi_free, pi_safe, policies, keys)
+    with timeit("handover"):
+        handover = refine_pi_safe(cfg, art, model, real_env, pi_free, pi_safe, policies, keys)
     choice = make_choice_module(cfg, real_env, keys, len(policies))
     mixture = MixtureActor(
         choice,

@@ -134,8 +134,12 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
     # Racecar's task file gives its mixture two detours of pi_free (four sub-policies): TINY's
     # one-switch candidates then need 4 + 12 (k - 1) = 40 candidates
     detours = ["mixture.num_candidates=40"] if task == "racecar" else []
-    # pi_safe fine-tuned on imagined handovers before the choice (off by default)
-    handover = ["mixture.handover_states=20", "mixture.handover_horizon=3"]
+    # pi_safe fine-tuned on imagined handovers before the choice (its task file: 3 rounds)
+    handover = [
+        "mixture.handover_states=20",
+        "mixture.handover_horizon=3",
+        "mixture.handover_rounds=2",
+    ]
     extra = [*detours, *handover] if task == "racecar" else []
     out = run("curriculum.py", tmp_path, f"task={task}", *extra)
     assert f"Curriculum on {task} (seed 0)" in out
