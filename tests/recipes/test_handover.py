@@ -87,3 +87,55 @@ def test_bad_handover_options_are_refused_by_name(override, message):
     cfg = compose_recipe_config("curriculum", ["task=racecar", override])
     with pytest.raises(ValueError, match=message):
         check_recipe_config(cfg, recipe="curriculum")
+
+
+def test_refine_fits_once_and_a_resumed_step_loads_its_result(tmp_path):
+    from omegaconf import OmegaConf
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    from recipes.common.checkpoint import StepArtifacts
+    from recipes.common.handover import refine_pi_safe
+
+    torch.manual_seed(0)
+    overrides = [
+        "task=racecar",
+        f"run_dir={tmp_path}",
+        "mixture.handover_states=12",
+        "mixture.handover_horizon=2",
+        "mixture.handover_rounds=2",
+        "mixture.horizon=3",
+        "mixture.epochs=1",
+        "planner.num_candidates=8",
+        "planner.horizon=3",
+    ]
+    cfg = compose_recipe_config("curriculum", overrides)
+    env = make_env("racecar", constrained=True, seed=0)
+    keys = policy_keys(get_task("racecar"))
+    # Step I's stored transitions, where the starts are drawn from
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.replay_buffer.size))
+    buffer.extend(env.rollout(30, break_when_any_done=False))
+    (tmp_path / "step1_free").mkdir()
+    buffer.dumps(tmp_path / "step1_free" / "data_30")
+    model = make_dynamics_model(env, [16], 1, "relu").eval()
+    pi_free = make_safe_policy(cfg, env, keys)
+    pi_safe = make_safe_policy(cfg, env, keys)
+    with torch.no_grad():
+        pi_safe(env.fake_tensordict())  # initialise the lazy first layer
+    before = {k: v.clone() for k, v in pi_safe.state_dict().items()}
+    art = StepArtifacts(tmp_path, "step3_mixture")
+    art.dir.mkdir(parents=True, exist_ok=True)
+    report = refine_pi_safe(cfg, art, model, env, pi_free, pi_safe, [pi_free, pi_safe], keys)
+    # 2 rounds of 12 // 3 = 4 starts, each its handover state and up to 2 more
+    assert 0 < report["handover_labels"] <= 2 * 4 * 3
+    tuned = pi_safe.state_dict()
+    assert any(not torch.equal(tuned[k], before[k]) for k in before)
+    assert art.path("pi_safe.pt").exists() and art.path("handover.json").exists()
+    # a resumed step: the stored weights and report, nothing labelled again
+    fresh = make_safe_policy(cfg, env, keys)
+    again = refine_pi_safe(cfg, art, model, env, pi_free, fresh, [pi_free, fresh], keys)
+    assert again == report
+    assert all(torch.equal(fresh.state_dict()[k], tuned[k]) for k in tuned)
+    # off (the thesis): nothing happens
+    OmegaConf.update(cfg, "mixture.handover_states", 0)
+    assert refine_pi_safe(cfg, art, model, env, pi_free, fresh, [pi_free, fresh], keys) == {}
+    env.close()
