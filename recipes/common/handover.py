@@ -57,9 +57,12 @@ def handover_states(
         delays = torch.randint(0, delay + 1, (part.numel(),), generator=generator)
         if delay:
             rollout = ImaginedRollout(
-                base, driver, horizon=delay, exploration_type=ExplorationType.DETERMINISTIC
+                base,
+                driver,
+                horizon=delay,
+                exploration_type=ExplorationType.DETERMINISTIC,
+                generator=generator,
             )
-            rollout.generator = generator
             out = rollout(part.clone())
             valid = out.get(rollout.mask_key).reshape(*out.batch_size)
             # the state after d driven steps: the start itself (d = 0) or next of step d - 1
@@ -73,9 +76,12 @@ def handover_states(
         handed.append(part)
     handed = torch.cat(handed)
     rollout = ImaginedRollout(
-        base, pi_safe, horizon=horizon, exploration_type=ExplorationType.DETERMINISTIC
+        base,
+        pi_safe,
+        horizon=horizon,
+        exploration_type=ExplorationType.DETERMINISTIC,
+        generator=generator,
     )
-    rollout.generator = generator
     after = rollout.transitions(rollout(handed.clone())).get("next").select(*state_keys)
     return torch.cat([handed, after])
 
@@ -121,7 +127,8 @@ def refine_pi_safe(
     expert = make_expert(cfg, field_env, proposal)
     drivers = [p for i, p in enumerate(policies) if i != SAFE]
     loss = BCLoss(pi_safe)
-    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(rounds * count * 2))
+    # a round labels at most per_round * (horizon + 1) states
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(rounds * per_round * (horizon + 1)))
     optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=1e-3)
     for index in range(rounds):
         with torch.no_grad():

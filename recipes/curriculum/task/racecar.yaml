@@ -57,8 +57,8 @@ mixture:
   detours: [60, -60]
   # pi_safe fine-tuned first on imagined handovers from pi_free and the detours, up to 10
   # steps late: at 1.3 m/s it kept its throttle open where Step II's expert braked; with
-  # this, seeds 1-2's mixture alone had 37 violating steps in 5,352 (held-out and recipe
-  # episodes), 55 in 5,203 without (docs/design.md, "Handover labels")
+  # this, the mixture alone had 6.2 violating steps per 1,000 over 30 episodes on each of
+  # seeds 0-2, 10.4 without (docs/results.md; docs/design.md, "Handover labels")
   handover_states: 3000
   handover_horizon: 40
   handover_rounds: 3
