@@ -23,6 +23,7 @@ from torchrl_safe.planners import (
 __all__ = [
     "choice_margin",
     "choice_prior",
+    "free_gate",
     "make_choice_expert",
     "make_choice_module",
     "mixture_policies",
@@ -36,6 +37,12 @@ def choice_margin(cfg: DictConfig) -> float:
     SAFE earlier, leaving the imitated choice room for its errors near the boundary."""
     margin = cfg.mixture.get("safety_margin")
     return cfg.planner.safety_margin if margin is None else margin
+
+
+def free_gate(threshold: float | None) -> dict:
+    """MixtureActor's keywords for ``mixture.free_threshold``: pi_free chosen only where
+    ``c(FREE | s)`` exceeds it (``gated=FREE``), none when it is ``None`` (the argmax)."""
+    return {} if threshold is None else {"gated": FREE, "gate_threshold": threshold}
 
 
 def mixture_policies(cfg: DictConfig, task, pi_free, pi_safe) -> list:

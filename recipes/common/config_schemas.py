@@ -185,6 +185,8 @@ CURRICULUM = Schema(
         "mixture.safe_class_weight": POSITIVE,
         "mixture.detour_class_weight": POSITIVE,  # each detour's labels in the choice loss
         "mixture.safe_threshold": real(0, 1, low_open=True, high_open=True),
+        # MixtureActor(gated=FREE, gate_threshold=): pi_free only where c(FREE | s) exceeds it
+        "mixture.free_threshold": optional(real(0, 1, low_open=True, high_open=True)),
         "mixture.safety_margin": optional(NON_NEGATIVE),  # null: planner.safety_margin
         "mixture.first_choice": one_of("best", "committed"),  # ChoicePlanner(first_choice=)
         "mixture.sequences": one_of("random", "switches"),  # ChoicePlanner(sequences=)
@@ -522,6 +524,7 @@ ADDED_KEYS = {
     "mixture.handover_states": 0,
     "mixture.handover_horizon": 20,
     "mixture.handover_rounds": 2,
+    "mixture.free_threshold": None,
 }
 
 

@@ -74,6 +74,7 @@ mixture:  # Step III: choice imitation
   safe_class_weight: 5.0  # weight of the (rare) SAFE labels in the choice imitation loss
   detour_class_weight: 1.0  # weight of each detour's labels (mixture.detours), like FREE's by default
   safe_threshold: 0.5  # choose pi_safe where p(SAFE) > this (0.5: the argmax, the thesis)
+  free_threshold:  # choose pi_free only where p(FREE) > this, else among the others (null: the argmax)
   safety_margin:  # the choice MPC's margin (null: planner.safety_margin); larger: earlier SAFE labels
   first_choice: best  # ChoicePlanner rule: best (the thesis) | committed (a first choice whose constant sequence is predicted safe)
   sequences: random  # the choice MPC's candidates: random (the thesis) | switches (every one-switch sequence first)

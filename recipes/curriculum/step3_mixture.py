@@ -42,6 +42,7 @@ from recipes.common import (
 )
 from recipes.common.choice import (
     choice_prior,
+    free_gate,
     make_choice_expert,
     make_choice_module,
     mixture_policies,
@@ -86,6 +87,7 @@ def run(cfg: DictConfig) -> dict:
         mode="argmax",
         prefer=SAFE,
         prefer_threshold=cfg.mixture.safe_threshold,
+        **free_gate(cfg.mixture.free_threshold),
         hold_steps=cfg.mixture.hold_steps,
     )
     expert, fallback, safeguard = make_choice_expert(cfg, model, real_env, model_env, policies)

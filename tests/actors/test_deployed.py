@@ -228,6 +228,9 @@ MIXTURES = {
     "chosen": {"evaluate": "chosen"},
     "prefer": {"prefer": SAFE, "prefer_threshold": 0.3},
     "prefer, chosen": {"prefer": SAFE, "prefer_threshold": 0.3, "evaluate": "chosen"},
+    # pi_free only where c(FREE | s) > 0.7 (with two policies: SAFE elsewhere)
+    "gated": {"gated": 0, "gate_threshold": 0.7},
+    "gated, prefer": {"gated": 0, "gate_threshold": 0.6, "prefer": SAFE, "prefer_threshold": 0.3},
     "sample": {"mode": "sample"},  # argmax under a deterministic exploration type
 }
 

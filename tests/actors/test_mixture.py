@@ -304,6 +304,66 @@ def test_prefer_arguments_are_checked(bad):
         MixtureActor(choice, [free, free], **bad)
 
 
+def _constant_policies(probs):
+    """A choice module giving ``probs`` on every state and one constant-action policy per
+    entry (policy i acts ``i``)."""
+    logits = torch.tensor(probs).log()
+    choice = TensorDictModule(
+        lambda obs: logits.expand(obs.shape[0], -1), ["observation"], ["choice_logits"]
+    )
+    policies = [
+        TensorDictModule(
+            lambda o, i=i: torch.full((o.shape[0], 1), float(i)), ["observation"], ["action"]
+        )
+        for i in range(len(probs))
+    ]
+    return choice, policies
+
+
+def test_gated_policy_acts_only_where_its_probability_exceeds_the_threshold():
+    # FREE the most probable (0.4) but not confident: the others hold 0.6 between them
+    choice, policies = _constant_policies([0.4, 0.25, 0.35])
+    td = TensorDict({"observation": torch.zeros(4, 3)}, [4])
+
+    def act(**kwargs):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return MixtureActor(choice, policies, **kwargs)(td.clone())
+
+    assert (act()["choice"] == 0).all()  # the argmax
+    assert (act(gated=0, gate_threshold=0.3)["choice"] == 0).all()  # 0.4 > 0.3
+    gated = act(gated=0, gate_threshold=0.5)
+    # without FREE the most probable of the others, and its action
+    assert (gated["choice"] == 2).all() and (gated["action"] == 2).all()
+    # the probabilities written are the choice module's own
+    torch.testing.assert_close(gated["choice_probs"][0], torch.tensor([0.4, 0.25, 0.35]))
+    # prefer reads the probabilities renormalised without the gated policy: p(SAFE) = 0.25 /
+    # 0.6 = 0.42 there, above a threshold of 0.4 (and below it among all three)
+    assert (act(gated=0, gate_threshold=0.5, prefer=1, prefer_threshold=0.4)["choice"] == 1).all()
+    assert (act(prefer=1, prefer_threshold=0.3)["choice"] == 0).all()
+    # sampling is not affected
+    torch.manual_seed(0)
+    sampled = MixtureActor(choice, policies, mode="sample", gated=0, gate_threshold=0.9)(
+        TensorDict({"observation": torch.zeros(400, 3)}, [400])
+    )
+    assert (sampled["choice"] == 0).float().mean() > 0.3
+
+
+@pytest.mark.parametrize(
+    "bad, match",
+    [
+        ({"gated": 3}, "gated must be None or a policy index"),
+        ({"gated": True}, "gated must be None or a policy index"),
+        ({"gated": 0, "gate_threshold": 0.0}, "gate_threshold must be a float in"),
+        ({"gate_threshold": 1.5}, "gate_threshold must be a float in"),
+        ({"gated": 1, "prefer": 1}, "gated and prefer must be different"),
+    ],
+)
+def test_gate_arguments_are_checked(bad, match):
+    choice, policies = _constant_policies([0.4, 0.25, 0.35])
+    with pytest.raises(ValueError, match=match):
+        MixtureActor(choice, policies, **bad)
+
+
 def _first_step_safe_choice() -> TensorDictModule:
     # SAFE on an episode's first step only (step_count 0), FREE afterwards
     def logits(step_count):

@@ -10,11 +10,19 @@ from torchrl_safe.actors.deployed import (
     deploy,
 )
 from torchrl_safe.actors.goal_detour import GoalDetour
-from torchrl_safe.actors.mixture import EVALUATE, FREE, MODES, SAFE, MixtureActor
+from torchrl_safe.actors.mixture import (
+    EVALUATE,
+    FREE,
+    MODES,
+    SAFE,
+    MixtureActor,
+    deterministic_choice,
+)
 from torchrl_safe.actors.shielded import ChoiceOverride, ShieldedPolicy
 
 __all__ = [
     "MixtureActor",
+    "deterministic_choice",
     "GoalDetour",
     "FREE",
     "SAFE",

@@ -70,7 +70,7 @@ from torchrl.modules import MLP
 from torchrl.modules.distributions import Delta, IndependentNormal, TanhNormal
 
 from torchrl_safe._utils import check_bool
-from torchrl_safe.actors.mixture import MixtureActor
+from torchrl_safe.actors.mixture import MixtureActor, deterministic_choice
 from torchrl_safe.models import ConcatInputs, MultiInputMLP
 
 __all__ = ["deploy", "DeployedPolicy", "DeployedMixture", "DEPLOYABLE_DISTRIBUTIONS"]
@@ -668,14 +668,15 @@ class DeployedMixture(nn.Module):
     """A :class:`~torchrl_safe.actors.MixtureActor` as a plain module: inputs to action.
 
     It acts as the mixture does under a deterministic exploration type (evaluation): the
-    choice is the argmax of the choice module's logits, overridden by ``prefer`` wherever its
-    probability exceeds ``prefer_threshold`` and held for ``hold_steps`` steps, and the action
-    is the chosen sub-policy's deterministic action (:class:`DeployedPolicy`). The mixture's
-    ``mode`` does not matter (``"sample"`` is the argmax under a deterministic exploration
-    type too); ``evaluate`` is honoured: ``"all"`` runs every sub-policy and selects with
-    ``torch.where`` (two sub-policies) or ``gather`` (no data-dependent control flow, no host
-    synchronisation), ``"chosen"`` runs only the chosen one (for one state, the fastest; a
-    batch is indexed per sub-policy).
+    choice is the argmax of the choice module's logits, without ``gated`` where its
+    probability is not above ``gate_threshold``, overridden by ``prefer`` wherever its
+    probability exceeds ``prefer_threshold`` (:func:`~torchrl_safe.actors.deterministic_choice`),
+    held for ``hold_steps`` steps, and the action is the chosen sub-policy's deterministic
+    action (:class:`DeployedPolicy`). The mixture's ``mode`` does not matter (``"sample"`` is
+    the argmax under a deterministic exploration type too); ``evaluate`` is honoured:
+    ``"all"`` runs every sub-policy and selects with ``torch.where`` (two sub-policies) or
+    ``gather`` (no data-dependent control flow, no host synchronisation), ``"chosen"`` runs
+    only the chosen one (for one state, the fastest; a batch is indexed per sub-policy).
 
     **Hold state.** With ``hold_steps > 0`` the steps left of a hold, MixtureActor's
     ``hold_key`` entry, are an explicit input and output: pass the ``hold`` returned by the
@@ -777,6 +778,8 @@ class DeployedMixture(nn.Module):
         self.num_policies = len(policies)
         self.prefer = mixture.prefer
         self.prefer_threshold = mixture.prefer_threshold
+        self.gated = mixture.gated
+        self.gate_threshold = mixture.gate_threshold
         self.hold_steps = mixture.hold_steps
         self.evaluate = mixture.evaluate
         self.return_choice = return_choice
@@ -840,14 +843,15 @@ class DeployedMixture(nn.Module):
                 f"{type(self).__name__}: the choice module must write logits of shape "
                 f"[*batch, {self.num_policies}], got {list(logits.shape)}."
             )
-        choice = logits.argmax(-1)
         prefer = self.prefer
-        if prefer is not None:
-            # a cost-sensitive decision, as MixtureActor's: the preferred policy wherever its
-            # probability exceeds the threshold
-            choice = choice.masked_fill(
-                logits.softmax(-1)[..., prefer] > self.prefer_threshold, prefer
-            )
+        # the same decision as MixtureActor's
+        choice = deterministic_choice(
+            logits,
+            prefer=prefer,
+            prefer_threshold=self.prefer_threshold,
+            gated=self.gated,
+            gate_threshold=self.gate_threshold,
+        )
         if not self.hold_steps:
             if hold is not None:
                 raise ValueError(
@@ -940,6 +944,8 @@ class DeployedMixture(nn.Module):
     def extra_repr(self) -> str:
         prefer = "" if self.prefer is None else f", prefer={self.prefer}"
         prefer += f", prefer_threshold={self.prefer_threshold}" if prefer else ""
+        if self.gated is not None:
+            prefer += f", gated={self.gated}, gate_threshold={self.gate_threshold}"
         hold = f", hold_steps={self.hold_steps}" if self.hold_steps else ""
         return (
             f"in_keys={self.in_keys}, num_policies={self.num_policies}, "

@@ -12,7 +12,7 @@ from torch import nn
 from torch.distributions import Categorical
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["MixtureActor", "FREE", "SAFE", "MODES", "EVALUATE"]
+__all__ = ["MixtureActor", "FREE", "SAFE", "MODES", "EVALUATE", "deterministic_choice"]
 
 #: index of the constraint-free (performant) sub-policy in the thesis' two-policy mixture.
 FREE = 0
@@ -31,6 +31,46 @@ _DETERMINISTIC_TYPES = (
     ExplorationType.MEAN,
     ExplorationType.MEDIAN,
 )
+
+
+def deterministic_choice(
+    logits: torch.Tensor,
+    *,
+    prefer: int | None = None,
+    prefer_threshold: float = 0.5,
+    gated: int | None = None,
+    gate_threshold: float = 0.5,
+) -> torch.Tensor:
+    """The deterministic choice ``[*B]`` from choice logits ``[*B, n]`` (before any hold).
+
+    The argmax, with two cost-sensitive rules. ``gated``: that policy is chosen only where
+    its probability exceeds ``gate_threshold``; elsewhere it is out of the choice, and the
+    others' probabilities are renormalised without it. ``prefer``: that policy is chosen
+    wherever its (renormalised) probability exceeds ``prefer_threshold``, whatever the
+    argmax says. :class:`MixtureActor` and :class:`~torchrl_safe.actors.DeployedMixture`
+    both decide with it.
+
+    Examples:
+        >>> logits = torch.tensor([[0.4, 0.3, 0.3]]).log()  # FREE most probable, not confidently
+        >>> deterministic_choice(logits).tolist()
+        [0]
+        >>> deterministic_choice(logits, gated=FREE, gate_threshold=0.5).tolist()  # then 1 or 2
+        [1]
+        >>> deterministic_choice(logits, gated=FREE, gate_threshold=0.3).tolist()
+        [0]
+    """
+    if gated is not None:
+        # out of the choice where not confident enough: its logit to -inf, the softmax below
+        # then renormalises the others without it
+        vetoed = logits.softmax(-1)[..., gated] <= gate_threshold
+        column = logits[..., gated].masked_fill(vetoed, float("-inf"))
+        logits = logits.clone()
+        logits[..., gated] = column
+    choice = logits.argmax(-1)
+    if prefer is not None:
+        preferred = logits.softmax(-1)[..., prefer] > prefer_threshold
+        choice = choice.masked_fill(preferred, prefer)
+    return choice
 
 
 def _unique_keys(groups) -> list:
@@ -118,6 +158,15 @@ class MixtureActor(TensorDictModuleBase):
             on weaker evidence, trading return for fewer missed switches. Default ``None``
             (the argmax, the thesis' rule). Sampling (``mode="sample"``) is not affected.
         prefer_threshold (float): in ``(0, 1)``. Default 0.5.
+        gated (int, optional): a policy that the deterministic choice takes only where its
+            probability exceeds ``gate_threshold``; elsewhere the choice is made among the
+            others, their probabilities renormalised without it (``prefer``'s threshold then
+            reads those). With more than two sub-policies the argmax can pick pi_free at
+            ``c(FREE | s) = 0.4`` while the policies that avoid what it is heading for hold the
+            other 0.6: ``gated=FREE`` lets pi_free act only where the choice module is
+            confident it may. Default ``None`` (the argmax). Not with ``gated == prefer``;
+            sampling is not affected. See :func:`deterministic_choice`.
+        gate_threshold (float): in ``(0, 1)``. Default 0.5.
         hold_steps (int): once the deterministic choice picks ``prefer`` (by the argmax or
             the threshold), keep it for this many further steps whatever the choice module
             says. A choice probability near the boundary otherwise alternates between the
@@ -168,6 +217,8 @@ class MixtureActor(TensorDictModuleBase):
         return_log_prob: bool = False,
         prefer: int | None = None,
         prefer_threshold: float = 0.5,
+        gated: int | None = None,
+        gate_threshold: float = 0.5,
         hold_steps: int = 0,
         logits_key: NestedKey = "choice_logits",
         probs_key: NestedKey = "choice_probs",
@@ -204,18 +255,27 @@ class MixtureActor(TensorDictModuleBase):
         ):
             if not isinstance(value, bool):
                 raise TypeError(f"{name}: {flag} must be a bool, got {value!r}.")
-        if prefer is not None and (
-            isinstance(prefer, bool)
-            or not isinstance(prefer, int)
-            or not 0 <= prefer < len(policies)
+        for what, index in (("prefer", prefer), ("gated", gated)):
+            if index is not None and (
+                isinstance(index, bool)
+                or not isinstance(index, int)
+                or not 0 <= index < len(policies)
+            ):
+                raise ValueError(
+                    f"{name}: {what} must be None or a policy index in [0, {len(policies)}), "
+                    f"got {index!r}."
+                )
+        for what, value in (
+            ("prefer_threshold", prefer_threshold),
+            ("gate_threshold", gate_threshold),
         ):
+            if isinstance(value, bool) or not (
+                isinstance(value, (int, float)) and 0.0 < value < 1.0
+            ):
+                raise ValueError(f"{name}: {what} must be a float in (0, 1), got {value!r}.")
+        if gated is not None and gated == prefer:
             raise ValueError(
-                f"{name}: prefer must be None or a policy index in [0, {len(policies)}), "
-                f"got {prefer!r}."
-            )
-        if not (isinstance(prefer_threshold, (int, float)) and 0.0 < prefer_threshold < 1.0):
-            raise ValueError(
-                f"{name}: prefer_threshold must be a float in (0, 1), got {prefer_threshold!r}."
+                f"{name}: gated and prefer must be different policies, got {gated} for both."
             )
         if isinstance(hold_steps, bool) or not isinstance(hold_steps, int) or hold_steps < 0:
             raise ValueError(f"{name}: hold_steps must be an int >= 0, got {hold_steps!r}.")
@@ -230,6 +290,8 @@ class MixtureActor(TensorDictModuleBase):
         self.policies = nn.ModuleList(policies)
         self.prefer = prefer
         self.prefer_threshold = float(prefer_threshold)
+        self.gated = gated
+        self.gate_threshold = float(gate_threshold)
         self.mode = mode
         self.evaluate = evaluate
         self.return_log_prob = return_log_prob
@@ -348,12 +410,15 @@ class MixtureActor(TensorDictModuleBase):
         """Writes the choice entries and the chosen sub-policy's action into ``tensordict``."""
         logits = self.choice_logits(tensordict)
         if self._deterministic():
-            choice = logits.argmax(-1)
-            if self.prefer is not None:
-                # a cost-sensitive decision: the preferred policy wherever its probability
-                # exceeds the threshold (0.5 with two policies is the argmax)
-                preferred = logits.softmax(-1)[..., self.prefer] > self.prefer_threshold
-                choice = torch.where(preferred, torch.full_like(choice, self.prefer), choice)
+            # the argmax, with the cost-sensitive rules (prefer's threshold of 0.5 with two
+            # policies is the argmax itself)
+            choice = deterministic_choice(
+                logits,
+                prefer=self.prefer,
+                prefer_threshold=self.prefer_threshold,
+                gated=self.gated,
+                gate_threshold=self.gate_threshold,
+            )
             if self.hold_steps:
                 choice = self._hold(tensordict, choice)
         else:
