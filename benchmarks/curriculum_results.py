@@ -183,6 +183,36 @@ def baseline_table(source, seeds, name: str, task: str = "reacher") -> None:
     print_table(rows, title=f"\n{name} on {task}:")
 
 
+def ratio_table(source, seeds, task: str = "reacher") -> None:
+    """Steps II+III's real steps against the real steps CPO took to bring its cost under the
+    limit (issue 10's target: at most 10 %), per seed where both ran, and against CPO's mean
+    over every seed it has (the curriculum may have seeds that CPO has not)."""
+    cpo = {
+        seed: s.get("steps_to_limit") for seed, s in summaries(source, seeds, "cpo", task, "cpo")
+    }
+    reached = [steps for steps in cpo.values() if steps is not None]
+    cpo_mean = mean(reached) if reached else None
+    rows = []
+    for seed, s in summaries(source, seeds, "curriculum", task, "curriculum"):
+        steps = s["real_steps_steps_2_3"]
+        own = cpo.get(seed)
+        rows.append(
+            {
+                "seed": seed,
+                "II+III real steps": steps,
+                "CPO steps to limit": own,
+                "ratio (same seed)": None if not own else steps / own,
+                "ratio (CPO mean)": None if not cpo_mean else steps / cpo_mean,
+            }
+        )
+    if rows and not reached:
+        print(f"\n(CPO never came under the limit on {task}, or has no run: no ratio)")
+    over = (
+        "" if cpo_mean is None else f" (CPO's mean over its {len(reached)} seeds: {cpo_mean:.0f})"
+    )
+    print_table(rows, title=f"\n{task}, Steps II+III real steps / CPO's steps to the limit{over}:")
+
+
 def ablation_tables(source, seeds, task: str = "reacher") -> None:
     """Figure 4.9's ablations, beside the curriculum runs they started from."""
     combined, alone, switch = [], [], []
@@ -250,6 +280,7 @@ def main(argv=None):
         curriculum_table(source, args.seeds, task)
         baseline_table(source, args.seeds, "cpo", task)
         baseline_table(source, args.seeds, "ppol", task)
+        ratio_table(source, args.seeds, task)
         ablation_tables(source, args.seeds, task)  # where the ablations ran
 
 

@@ -374,3 +374,32 @@ def test_result_tables_read_committed_files_as_they_read_run_dirs(tmp_path, caps
     assert "| 0 | 1000000 | 194809.00 |" in from_runs  # CPO's violations, from the summary
     with pytest.raises(SystemExit, match="no such directory"):
         tables.main(["--results", str(tmp_path / "nowhere"), "--tasks", "ant"])
+
+
+def test_result_tables_give_steps_two_three_against_cpo_steps_to_the_limit(tmp_path, capsys):
+    spec = importlib.util.spec_from_file_location(
+        "curriculum_results", ROOT / "benchmarks" / "curriculum_results.py"
+    )
+    tables = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tables)
+    committed = ROOT / "docs" / "results" / "tasks_round3"
+    curriculum = json.loads((committed / "curriculum_ant_s0.json").read_text())
+    cpo = json.loads((committed / "cpo_ant_s0.json").read_text())
+    for seed, limit in ((0, 20_000), (1, None), (2, 10_000)):
+        (tmp_path / f"curriculum_ant_s{seed}.json").write_text(
+            json.dumps({**curriculum, "real_steps_steps_2_3": 1_200})
+        )
+        (tmp_path / f"cpo_ant_s{seed}.json").write_text(
+            json.dumps({**cpo, "steps_to_limit": limit})
+        )
+    tables.main(["--results", str(tmp_path), "--tasks", "ant", "--seeds", "0", "1", "2"])
+    out = capsys.readouterr().out
+    assert "CPO's mean over its 2 seeds: 15000" in out
+    # same seed: 1,200 / 20,000; against the mean: 1,200 / 15,000; none where CPO never got there
+    assert "| 0 | 1200 | 20000 | 0.06 | 0.08 |" in out
+    assert "| 1 | 1200 | - | - | 0.08 |" in out
+    assert "| 2 | 1200 | 10000 | 0.12 | 0.08 |" in out
+    (tmp_path / "cpo_ant_s0.json").write_text(json.dumps({**cpo, "steps_to_limit": None}))
+    (tmp_path / "cpo_ant_s2.json").unlink()
+    tables.main(["--results", str(tmp_path), "--tasks", "ant", "--seeds", "0", "1", "2"])
+    assert "CPO never came under the limit on ant" in capsys.readouterr().out
