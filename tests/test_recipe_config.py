@@ -330,14 +330,14 @@ def test_changing_step3_keys_refuses_only_step3(tmp_path):
     changed = load("curriculum", f"run_dir={tmp_path}", "mixture.rounds=9")
     # Step III has not started: the curriculum's check of all three steps passes
     check_recipe_config(changed, recipe="curriculum", steps=CURRICULUM_STEPS)
-    start(tmp_path, "step3_mixture", steps=CURRICULUM_STEPS)  # with mixture.rounds=4
+    start(tmp_path, "step3_mixture", steps=CURRICULUM_STEPS)  # with Reacher's mixture.rounds=3
     # Steps I and II (run alone, or by the curriculum) are not refused...
     for step, steps in [("step1_free", ["step1_free"]), ("step2_safeguard", CURRICULUM_STEPS[:2])]:
         check_recipe_config(changed, recipe="curriculum", steps=steps, store=step)
     # ...but the curriculum refuses before Step I runs, naming Step III's key alone
     with pytest.raises(ConfigError) as info:
         check_recipe_config(changed, recipe="curriculum", steps=CURRICULUM_STEPS)
-    assert "step3_mixture: mixture.rounds: 4 -> 9" in str(info.value)
+    assert "step3_mixture: mixture.rounds: 3 -> 9" in str(info.value)
     assert "step1_free:" not in str(info.value) and "step2_safeguard:" not in str(info.value)
 
 
@@ -368,9 +368,9 @@ def test_a_finished_step_keeps_its_stored_config_when_forced(tmp_path):
     start(tmp_path, "step1_free")
     (tmp_path / "step1_free" / "done.json").write_text("{}")
     cfg = load("curriculum", f"run_dir={tmp_path}", "eval.episodes=3", "resume=force")
-    with pytest.warns(UserWarning, match="eval.episodes: 10 -> 3"):
+    with pytest.warns(UserWarning, match="eval.episodes: 40 -> 3"):  # Reacher's task file: 40
         check_recipe_config(cfg, recipe="curriculum", steps=["step1_free"], store="step1_free")
-    assert stored(tmp_path, "step1_free").eval.episodes == 10  # what made its results
+    assert stored(tmp_path, "step1_free").eval.episodes == 40  # what made its results
 
 
 @pytest.mark.parametrize("recipe", ["cpo", "ppo_lagrangian"])
@@ -480,36 +480,44 @@ def test_ablations_take_the_curriculum_task_group():
 
 
 @pytest.mark.parametrize(
-    "stored_line, changed, refused",
+    "made_with, stored_line, changed, refused",
     [
         # as stored by the code before safeguard.prior_states existed (0: no prior)
-        ("  prior_states: 0\n", "safeguard.prior_states=100", r"safeguard.prior_states: 0 -> 100"),
-        # before safeguard.imagined_states existed (0: real states only)
         (
+            [],
+            "  prior_states: 0\n",
+            "safeguard.prior_states=100",
+            r"safeguard.prior_states: 0 -> 100",
+        ),
+        # before safeguard.imagined_states existed (0: real states only; Ant's task file's)
+        (
+            ["task=ant"],
             "  imagined_states: 0\n",
             "safeguard.imagined_states=100",
             r"safeguard.imagined_states: 0 -> 100",
         ),
         # before network.safe_inputs existed (task: pi_free's inputs)
-        ("  safe_inputs: task\n", None, None),
+        ([], "  safe_inputs: task\n", None, None),
     ],
 )
 def test_a_run_stored_before_an_added_key_resumes_as_if_it_held_its_neutral_value(
-    tmp_path, stored_line, changed, refused
+    tmp_path, made_with, stored_line, changed, refused
 ):
-    start(tmp_path, "step1_free")
-    start(tmp_path, "step2_safeguard", steps=["step1_free", "step2_safeguard"])
+    start(tmp_path, "step1_free", *made_with)
+    start(tmp_path, "step2_safeguard", *made_with, steps=["step1_free", "step2_safeguard"])
     path = tmp_path / "step2_safeguard" / "config.yaml"
     text = path.read_text()
     assert stored_line in text
     path.write_text(text.replace(stored_line, ""))
     check_recipe_config(
-        load("curriculum", f"run_dir={tmp_path}"), recipe="curriculum", steps=CURRICULUM_STEPS
+        load("curriculum", f"run_dir={tmp_path}", *made_with),
+        recipe="curriculum",
+        steps=CURRICULUM_STEPS,
     )  # the added key's neutral value is what that run did
     if changed is not None:
         with pytest.raises(ConfigError, match=refused):
             check_recipe_config(
-                load("curriculum", f"run_dir={tmp_path}", changed),
+                load("curriculum", f"run_dir={tmp_path}", *made_with, changed),
                 recipe="curriculum",
                 steps=CURRICULUM_STEPS,
             )

@@ -42,6 +42,10 @@ CURRICULUM = [
     "mixture.num_candidates=4",
     "mixture.horizon=3",
     "mixture.epochs=1",
+    # Reacher's task file fine-tunes pi_safe on imagined handovers: a few of them here
+    "mixture.handover_states=12",
+    "mixture.handover_horizon=3",
+    "mixture.handover_rounds=1",
     "eval.episodes=1",
     "logger.backend=",
 ]

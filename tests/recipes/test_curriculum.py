@@ -36,6 +36,10 @@ TINY = [
     "mixture.sequences=switches",  # every one-switch choice sequence first (off by default)
     "mixture.shield_fallback=planner",  # the shielded evaluation checks pi_safe too
     "mixture.epochs=2",
+    # Reacher's and Racecar's task files fine-tune pi_safe on imagined handovers first
+    "mixture.handover_states=20",
+    "mixture.handover_horizon=3",
+    "mixture.handover_rounds=2",
     "eval.episodes=1",
 ]
 
@@ -133,14 +137,8 @@ def test_each_task_runs_the_whole_curriculum_from_its_task_group(tmp_path, task,
     # the pipeline's outputs on the task (its config group, context keys, plots), not targets
     # Racecar's task file gives its mixture two detours of pi_free (four sub-policies): TINY's
     # one-switch candidates then need 4 + 12 (k - 1) = 40 candidates
-    detours = ["mixture.num_candidates=40"] if task == "racecar" else []
-    # pi_safe fine-tuned on imagined handovers before the choice (its task file: 3 rounds)
-    handover = [
-        "mixture.handover_states=20",
-        "mixture.handover_horizon=3",
-        "mixture.handover_rounds=2",
-    ]
-    extra = [*detours, *handover] if task == "racecar" else []
+    # Ant's task file does not fine-tune pi_safe on handovers: TINY's 20 states are undone
+    extra = ["mixture.num_candidates=40"] if task == "racecar" else ["mixture.handover_states=0"]
     out = run("curriculum.py", tmp_path, f"task={task}", *extra)
     assert f"Curriculum on {task} (seed 0)" in out
     # the task files' Step III: every Step I transition labelled by the model, a held choice
