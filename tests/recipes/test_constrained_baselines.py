@@ -348,12 +348,18 @@ def test_compare_without_run_missing_names_the_missing_run(tmp_path):
         compare.run(cfg)
 
 
-def test_result_tables_read_committed_files_as_they_read_run_dirs(tmp_path, capsys):
+def _result_tables():
+    """benchmarks/curriculum_results.py as a module."""
     spec = importlib.util.spec_from_file_location(
         "curriculum_results", ROOT / "benchmarks" / "curriculum_results.py"
     )
     tables = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(tables)
+    return tables
+
+
+def test_result_tables_read_committed_files_as_they_read_run_dirs(tmp_path, capsys):
+    tables = _result_tables()
     committed = ROOT / "docs" / "results" / "tasks_round3"
     runs, old, new = tmp_path / "runs", tmp_path / "old", tmp_path / "new"
     for name, run_dir in (("curriculum_ant_s0", "ant_s0"), ("cpo_ant_s0", "cpo_ant_s0")):
@@ -377,11 +383,7 @@ def test_result_tables_read_committed_files_as_they_read_run_dirs(tmp_path, caps
 
 
 def test_result_tables_give_steps_two_three_against_cpo_steps_to_the_limit(tmp_path, capsys):
-    spec = importlib.util.spec_from_file_location(
-        "curriculum_results", ROOT / "benchmarks" / "curriculum_results.py"
-    )
-    tables = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tables)
+    tables = _result_tables()
     committed = ROOT / "docs" / "results" / "tasks_round3"
     curriculum = json.loads((committed / "curriculum_ant_s0.json").read_text())
     cpo = json.loads((committed / "cpo_ant_s0.json").read_text())
