@@ -197,6 +197,10 @@ CURRICULUM = Schema(
         "mixture.handover_states": integer(minimum=0),  # pi_safe's imagined handovers, labelled
         "mixture.handover_horizon": COUNT,  # pi_safe's steps after each imagined handover
         "mixture.handover_rounds": COUNT,  # DAgger rounds of those, in the learned model
+        "mixture.handover_epochs": optional(COUNT),  # null: mixture.epochs
+        # the handover fit's labels weighted 1 + gain * exp(-distance / scale) (0: unweighted)
+        "mixture.handover_near_weight": NON_NEGATIVE,
+        "mixture.handover_near_scale": POSITIVE,
         "mixture.beta": UNIT,
         "mixture.epochs": COUNT,
         "eval.checkpoint_every": COUNT,
@@ -525,6 +529,9 @@ ADDED_KEYS = {
     "mixture.handover_horizon": 20,
     "mixture.handover_rounds": 2,
     "mixture.free_threshold": None,
+    "mixture.handover_epochs": None,
+    "mixture.handover_near_weight": 0.0,
+    "mixture.handover_near_scale": 0.25,
 }
 
 

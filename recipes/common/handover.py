@@ -21,10 +21,23 @@ from recipes.common.checkpoint import StepArtifacts, derive_seed
 from recipes.common.model_env import make_model_env, step1_states
 from recipes.common.safeguard import label_with_expert, make_expert
 from torchrl_safe.actors import SAFE
-from torchrl_safe.envs import ImaginedRollout
-from torchrl_safe.imitation import BCLoss, aggregate_and_fit
+from torchrl_safe.envs import ImaginedRollout, make_constraint
+from torchrl_safe.imitation import BCLoss, WeightedBCLoss, aggregate_and_fit
 
-__all__ = ["handover_states", "refine_pi_safe"]
+__all__ = ["handover_states", "near_obstacle_weights", "refine_pi_safe"]
+
+#: the labels' weight entry with ``mixture.handover_near_weight`` (WeightedBCLoss's default)
+WEIGHT_KEY = "bc_weight"
+
+
+def near_obstacle_weights(distance: torch.Tensor, *, gain: float, scale: float) -> torch.Tensor:
+    """``1 + gain * exp(-max(d, 0) / scale)`` per state: the handover fit's weights.
+
+    ``d`` is the constraint distance of the labelled state (> 0 safe). Far from the
+    obstacles a state counts once; at the boundary (or inside) ``1 + gain`` times, with
+    ``scale`` the distance over which the extra weight falls by ``e``.
+    """
+    return 1.0 + gain * torch.exp(-distance.clamp(min=0.0) / scale)
 
 
 def handover_states(
@@ -98,8 +111,13 @@ def refine_pi_safe(
     ``mixture.handover_horizon`` steps from the handover (:func:`handover_states`); about
     ``mixture.handover_states`` states per round, each labelled with one plan of Step II's
     expert (random shooting on the field alone), join one buffer, and pi_safe, from Step
-    II's weights, is refitted on all of it for ``mixture.epochs`` epochs. Round ``r + 1``
-    so sees where round ``r``'s pi_safe went wrong. The result is ``<step>/pi_safe.pt``; a
+    II's weights, is refitted on all of it for ``mixture.handover_epochs`` epochs (null:
+    ``mixture.epochs``). Round ``r + 1`` so sees where round ``r``'s pi_safe went wrong.
+    With ``mixture.handover_near_weight`` > 0 the fit weighs each label by the state's
+    distance to the constraint (:func:`near_obstacle_weights`, over
+    ``mixture.handover_near_scale``; :class:`~torchrl_safe.imitation.WeightedBCLoss`): the
+    few labels next to an obstacle, where pi_safe must brake or steer, against the many far
+    from one, where it only brakes. The result is ``<step>/pi_safe.pt``; a
     resumed step loads it instead of labelling again. Returns the report, also in
     ``<step>/handover.json`` (``handover_labels``: the buffer's states, ``handover_loss``:
     the last fit's loss), or ``{}`` when the option is 0 (the thesis' pi_safe, as Step II
@@ -126,7 +144,10 @@ def refine_pi_safe(
     proposal = pi_free if cfg.planner.proposal == "free" else None
     expert = make_expert(cfg, field_env, proposal)
     drivers = [p for i, p in enumerate(policies) if i != SAFE]
-    loss = BCLoss(pi_safe)
+    gain = cfg.mixture.get("handover_near_weight") or 0.0
+    epochs = cfg.mixture.get("handover_epochs") or cfg.mixture.epochs
+    constraint = make_constraint(cfg.env.task) if gain else None
+    loss = WeightedBCLoss(pi_safe, weight_key=WEIGHT_KEY) if gain else BCLoss(pi_safe)
     # a round labels at most per_round * (horizon + 1) states
     buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(rounds * per_round * (horizon + 1)))
     optimizer = torch.optim.Adam([p for p in loss.parameters() if p.requires_grad], lr=1e-3)
@@ -143,7 +164,14 @@ def refine_pi_safe(
                 generator=generator,
             )
             labelled = label_with_expert(expert, states, state_keys)
-        report = aggregate_and_fit(buffer, labelled, loss, optimizer, epochs=cfg.mixture.epochs)
+            if gain:
+                weights = near_obstacle_weights(
+                    constraint.distance(labelled),
+                    gain=gain,
+                    scale=cfg.mixture.handover_near_scale,
+                )
+                labelled.set(WEIGHT_KEY, weights)
+        report = aggregate_and_fit(buffer, labelled, loss, optimizer, epochs=epochs)
         print(
             f"[{art.step}] handover round {index}: {labelled.numel()} imagined states, "
             f"loss {report['loss']:.3g}"

@@ -85,6 +85,9 @@ mixture:  # Step III: choice imitation
   handover_states: 0  # pi_safe fine-tuned first on about this many imagined handovers, labelled by Step II's expert (0: the thesis)
   handover_horizon: 20  # pi_safe's steps after each imagined handover
   handover_rounds: 2  # DAgger rounds of those in the learned model (each labels handover_states)
+  handover_epochs:  # epochs of pi_safe's refit on those (null: mixture.epochs)
+  handover_near_weight: 0.0  # labels weighted 1 + this * exp(-distance / scale) (0: unweighted)
+  handover_near_scale: 0.25  # that scale, in the constraint's distance units (m on Racecar)
   beta: 0.5
   epochs: 20
 

@@ -1,4 +1,5 @@
-"""Behaviour-cloning losses: ChoiceImitationLoss by hand, and BCLoss's MSE and Gaussian NLL."""
+"""Behaviour-cloning losses: ChoiceImitationLoss by hand, BCLoss's MSE and Gaussian NLL, and
+WeightedBCLoss's weighted mean."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from torch import nn
 from torch.distributions import Normal
 from torchrl.modules import ProbabilisticActor
 
-from torchrl_safe.imitation import BCLoss, ChoiceImitationLoss
+from torchrl_safe.imitation import BCLoss, ChoiceImitationLoss, WeightedBCLoss
 
 pytestmark = pytest.mark.filterwarnings("ignore:The name target_actor_network_params")
 
@@ -139,3 +140,75 @@ def test_bc_loss_is_the_gaussian_nll_for_a_loc_scale_learner():
     z = (data["action"] - out["loc"]) / out["scale"]
     nll = 0.5 * z**2 + out["scale"].log() + 0.5 * math.log(2 * math.pi)
     torch.testing.assert_close(BCLoss(learner)(data)["loss_bc"], nll.mean())
+
+
+def weighted_data(weight):
+    torch.manual_seed(0)
+    weight = torch.as_tensor(weight, dtype=torch.float32)
+    batch = weight.shape[:1]
+    return TensorDict(
+        {
+            "observation": torch.randn(*batch, 3),
+            "action": torch.randn(*batch, 2),
+            "bc_weight": weight,
+        },
+        batch,
+    )
+
+
+def test_weighted_bc_loss_by_hand():
+    learner = TensorDictModule(nn.Linear(3, 2), ["observation"], ["action"])
+    data = weighted_data([3.0, 1.0, 0.0, 2.0])
+    with torch.no_grad():
+        per_state = (learner.module(data["observation"]) - data["action"]).pow(2).mean(-1)
+    out = WeightedBCLoss(learner)(data)
+    expected = (torch.tensor([3.0, 1.0, 0.0, 2.0]) * per_state).sum() / 6.0
+    torch.testing.assert_close(out["loss_bc"], expected)
+    torch.testing.assert_close(out["bc_weight_mean"], torch.tensor(1.5))
+    # equal weights: TorchRL's BCLoss, whatever their value; a [B, 1] weight reads the same
+    for weight in (torch.ones(4), torch.full((4,), 7.0), torch.full((4, 1), 0.5)):
+        data.set("bc_weight", weight)
+        torch.testing.assert_close(
+            WeightedBCLoss(learner)(data)["loss_bc"], BCLoss(learner)(data)["loss_bc"]
+        )
+
+
+def test_weighted_bc_loss_ignores_zero_weight_states_in_the_gradient():
+    learner = TensorDictModule(nn.Linear(3, 2), ["observation"], ["action"])
+    data = weighted_data([1.0, 0.0])
+    loss = WeightedBCLoss(learner)
+    loss(data)["loss_bc"].backward()
+    grad = learner.module.weight.grad.clone()
+    learner.zero_grad()
+    changed = data.clone()
+    changed["action"][1] += 100.0  # a zero-weight label, however far off, changes nothing
+    loss(changed)["loss_bc"].backward()
+    torch.testing.assert_close(learner.module.weight.grad, grad)
+
+
+def test_weighted_bc_loss_weighs_a_probabilistic_learner_nll():
+    torch.manual_seed(0)
+    params = TensorDictModule(
+        nn.Sequential(nn.Linear(3, 4), NormalParamExtractor()), ["observation"], ["loc", "scale"]
+    )
+    learner = ProbabilisticActor(params, in_keys=["loc", "scale"], distribution_class=Normal)
+    data = weighted_data([1.0, 0.0, 1.0])
+    value = WeightedBCLoss(learner)(data)["loss_bc"]
+    kept = data[torch.tensor([0, 2])]
+    torch.testing.assert_close(value, BCLoss(learner)(kept)["loss_bc"])
+
+
+def test_weighted_bc_loss_reads_its_weight_key_and_refuses_bad_weights():
+    learner = TensorDictModule(nn.Linear(3, 2), ["observation"], ["action"])
+    loss = WeightedBCLoss(learner, weight_key=("labels", "w"))
+    assert ("labels", "w") in loss.in_keys
+    data = weighted_data([1.0, 2.0])
+    with pytest.raises(KeyError, match="weight_key"):
+        loss(data)
+    data.set(("labels", "w"), torch.ones(2, 3))
+    with pytest.raises(ValueError, match=r"shape \[\*B\] or \[\*B, 1\]"):
+        loss(data)
+    data.set(("labels", "w"), torch.tensor([1.0, 2.0]))
+    torch.testing.assert_close(
+        loss(data)["loss_bc"], WeightedBCLoss(learner)(weighted_data([1.0, 2.0]))["loss_bc"]
+    )

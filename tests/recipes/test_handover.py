@@ -5,7 +5,7 @@ import torch
 
 from recipes.common import compose_recipe_config
 from recipes.common.factories import make_dynamics_model
-from recipes.common.handover import handover_states
+from recipes.common.handover import handover_states, near_obstacle_weights
 from recipes.common.model_env import make_model_env, make_safe_policy, policy_keys
 from torchrl_safe.envs import get_task, make_env
 
@@ -79,6 +79,9 @@ def test_inputs_are_untouched(setting):
         ("mixture.handover_states=-1", "mixture.handover_states"),
         ("mixture.handover_horizon=0", "mixture.handover_horizon"),
         ("mixture.handover_rounds=0", "mixture.handover_rounds"),
+        ("mixture.handover_epochs=0", "mixture.handover_epochs"),
+        ("mixture.handover_near_weight=-1", "mixture.handover_near_weight"),
+        ("mixture.handover_near_scale=0", "mixture.handover_near_scale"),
     ],
 )
 def test_bad_handover_options_are_refused_by_name(override, message):
@@ -89,7 +92,17 @@ def test_bad_handover_options_are_refused_by_name(override, message):
         check_recipe_config(cfg, recipe="curriculum")
 
 
-def test_refine_fits_once_and_a_resumed_step_loads_its_result(tmp_path):
+def test_near_obstacle_weights():
+    distance = torch.tensor([-0.1, 0.0, 0.25, 10.0])
+    weights = near_obstacle_weights(distance, gain=4.0, scale=0.25)
+    # inside and at the boundary: 1 + gain; one scale out: 1 + gain / e; far: 1
+    torch.testing.assert_close(weights[:3], torch.tensor([5.0, 5.0, 1.0 + 4.0 / torch.e]))
+    assert abs(float(weights[3]) - 1.0) < 1e-12
+    assert (near_obstacle_weights(distance, gain=0.0, scale=0.25) == 1).all()
+
+
+@pytest.mark.parametrize("near_weight", [0.0, 4.0])
+def test_refine_fits_once_and_a_resumed_step_loads_its_result(tmp_path, near_weight):
     from omegaconf import OmegaConf
     from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -105,6 +118,8 @@ def test_refine_fits_once_and_a_resumed_step_loads_its_result(tmp_path):
         "mixture.handover_rounds=2",
         "mixture.horizon=3",
         "mixture.epochs=1",
+        f"mixture.handover_near_weight={near_weight}",
+        "mixture.handover_epochs=2",
         "planner.num_candidates=8",
         "planner.horizon=3",
     ]

@@ -7,7 +7,7 @@ fits ``pi_safe`` to the planner's actions with TorchRL's :class:`BCLoss`; Step I
 mixture's choice module to the ChoicePlanner's choices with :class:`ChoiceImitationLoss`.
 """
 
-from torchrl_safe.imitation.bc import REDUCTIONS, BCLoss, ChoiceImitationLoss
+from torchrl_safe.imitation.bc import REDUCTIONS, BCLoss, ChoiceImitationLoss, WeightedBCLoss
 from torchrl_safe.imitation.dagger import (
     EXPERT_ACTED,
     LEARNER_TRIED,
@@ -22,5 +22,6 @@ __all__ = [
     "EXPERT_ACTED",
     "BCLoss",
     "ChoiceImitationLoss",
+    "WeightedBCLoss",
     "REDUCTIONS",
 ]

@@ -21,7 +21,7 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import BCLoss, LossModule
 
-__all__ = ["BCLoss", "ChoiceImitationLoss", "REDUCTIONS"]
+__all__ = ["BCLoss", "ChoiceImitationLoss", "WeightedBCLoss", "REDUCTIONS"]
 
 #: accepted values of ``reduction``.
 REDUCTIONS = ("mean", "sum", "none")
@@ -194,3 +194,92 @@ class ChoiceImitationLoss(LossModule):
         out = TensorDict({"loss_choice": loss, "choice_accuracy": accuracy})
         self._clear_weakrefs(tensordict, out, "choice_network_params")
         return out
+
+
+class WeightedBCLoss(BCLoss):
+    """TorchRL's :class:`~torchrl.objectives.BCLoss` with a weight per labelled state.
+
+    .. math::
+
+        \\mathcal{L}(\\theta) = \\frac{\\sum_{s \\in B} w(s)\\, \\ell_\\theta(s)}
+        {\\sum_{s \\in B} w(s)}
+
+    where :math:`\\ell_\\theta(s)` is ``BCLoss``'s per-state loss (the MSE averaged over the
+    action's dimensions for a deterministic learner, the negative log-likelihood for a
+    probabilistic one) and :math:`w(s) \\ge 0` is read from the batch at ``weight_key``. With
+    every weight equal it is ``BCLoss`` with ``reduction="mean"``. Why: the expert's labels
+    that matter most can be a small share of the data (on Racecar, the states a few steps
+    from an obstacle among many far from it, where pi_safe only brakes); weights computed
+    when the states are labelled move the fit towards them without dropping the rest.
+
+    Args:
+        actor_network (TensorDictModule): the learner, as for ``BCLoss``.
+
+    Keyword Args:
+        weight_key (NestedKey): the per-state weight, ``[*B]`` or ``[*B, 1]``, stored with the
+            labels (e.g. in the replay buffer). Default ``"bc_weight"``.
+        loss_function: as for ``BCLoss`` (default: MSE for a deterministic learner).
+
+    Output entries: ``loss_bc`` (the weighted mean) and ``bc_weight_mean`` (the batch's mean
+    weight, detached, for logging).
+
+    Reference: the imitation of the safeguarding planner, thesis section 4.4.2 and Algorithm 3
+    (unweighted there); the per-state weights are an addition of this library.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import TensorDictModule
+        >>> learner = TensorDictModule(torch.nn.Linear(3, 2), ["observation"], ["action"])
+        >>> loss = WeightedBCLoss(learner)
+        >>> data = TensorDict(
+        ...     {
+        ...         "observation": torch.randn(8, 3),
+        ...         "action": torch.randn(8, 2),
+        ...         "bc_weight": torch.ones(8),
+        ...     },
+        ...     [8],
+        ... )
+        >>> out = loss(data)
+        >>> torch.allclose(out["loss_bc"], BCLoss(learner)(data)["loss_bc"])
+        True
+        >>> out["loss_bc"].backward()
+        >>> "bc_weight" in loss.in_keys
+        True
+    """
+
+    def __init__(self, actor_network, *, weight_key: NestedKey = "bc_weight", loss_function=None):
+        super().__init__(actor_network, loss_function=loss_function, reduction="none")
+        self.weight_key = weight_key
+        # the per-state losses are reduced here, with the weights; a mask entry of the batch
+        # ("auto") would drop rows before that and misalign them with the weights
+        self.loss_mask_key = None
+
+    def _set_in_keys(self):
+        super()._set_in_keys()
+        if self.weight_key not in self._in_keys:
+            self._in_keys.append(self.weight_key)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Computes the weighted ``loss_bc`` (and ``bc_weight_mean``) on a labelled batch."""
+        batch = tensordict.batch_size
+        weight = tensordict.get(self.weight_key, default=None)
+        if weight is None:
+            raise KeyError(
+                f"{type(self).__name__}: the batch has no weight entry {self.weight_key!r} "
+                f"(weight_key); store one with the labels."
+            )
+        if weight.shape == (*batch, 1):
+            weight = weight.squeeze(-1)
+        if weight.shape != batch:
+            raise ValueError(
+                f"{type(self).__name__}: the weight {self.weight_key!r} must have shape [*B] or "
+                f"[*B, 1] = {list(batch)}, got {list(weight.shape)}."
+            )
+        per_state = super().forward(tensordict).get("loss_bc")
+        # elementwise losses (MSE) carry the action's dimensions: one loss per state
+        per_state = per_state.reshape(*batch, -1).mean(-1)
+        weight = weight.to(per_state.dtype)
+        loss = (weight * per_state).sum() / weight.sum().clamp_min(1e-12)
+        return TensorDict({"loss_bc": loss, "bc_weight_mean": weight.mean().detach()})
