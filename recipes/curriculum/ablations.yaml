@@ -6,6 +6,12 @@ defaults:
   - config
   - _self_
 
+# The budgets below are the 8,000 real steps of Racecar's and Ant's Steps II+III (8 rounds of
+# 1,000). Reacher's curriculum now takes 1,200 (6 rounds of 200): run its ablations with
+#   ablation.alone_rounds=6 ablation.ppo_switch.total_frames=1200
+#   ablation.ppo_switch.frames_per_batch=400 ablation.ppo_switch.mini_batch_size=200
+#   ablation.ppo_switch.eval_every_batches=1
+# (docs/results.md, "Reacher's ablations on 1,200 real steps").
 ablation:
   # combined_reward: Step II with task reward + w * potential field, for each w
   combined_weights: [0.01, 0.1, 1.0]  # 1.0 is the curriculum's Step III weight
