@@ -19,6 +19,11 @@ scores), and gives the median time per call. All timings go through public calls
 by hand:
 
     python benchmarks/transforms.py [--steps 250] [--repeats 25] [--batch 1000]
+        [--paths rollout collector]
+
+``--paths collector`` takes Part 1's steps through a TorchRL ``Collector`` (preallocated
+buffers, as the recipes collect) instead of ``env.rollout``, whose stacking of every step's
+TensorDict at the end is part of what carrying an entry costs there.
 """
 
 from __future__ import annotations
@@ -29,6 +34,7 @@ import time
 
 import torch
 from tensordict import TensorDict
+from torchrl.collectors import Collector
 from torchrl.data import Unbounded
 from torchrl.envs import StepCounter, Transform
 
@@ -150,37 +156,75 @@ def build_env(which: str, constraint, seed: int):
     return env
 
 
-def time_rollout(env, steps: int, seed: int) -> tuple[float, float]:
-    """Wall-clock and process-CPU seconds per step of one rollout."""
-    torch.manual_seed(seed)
+#: how the real steps are taken: ``env.rollout`` (steps stacked into one TensorDict at the
+#: end), or a TorchRL ``Collector`` with ``use_buffers=True`` (each step written into a
+#: preallocated batch), the way the recipes collect
+PATHS = ("rollout", "collector")
+
+
+class RolloutSteps:
+    """``steps`` random-action steps of ``env`` per call, through ``env.rollout``."""
+
+    def __init__(self, env, steps: int):
+        self.env, self.steps = env, steps
+        env.rollout(20, break_when_any_done=False)  # warm-up: lazy spec and key caches
+
+    def __call__(self, seed: int) -> None:
+        torch.manual_seed(seed)
+        self.env.rollout(self.steps, break_when_any_done=False)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class CollectorSteps:
+    """``steps`` random-action steps of ``env`` per call: one batch of a TorchRL
+    ``Collector`` (no policy: random actions from the spec) with preallocated buffers."""
+
+    def __init__(self, env, steps: int):
+        self.collector = Collector(
+            env, None, frames_per_batch=steps, total_frames=-1, use_buffers=True
+        )
+        self.batches = iter(self.collector)
+        next(self.batches)  # warm-up: the buffers are allocated on the first batch
+
+    def __call__(self, seed: int) -> None:
+        next(self.batches)
+
+    def close(self) -> None:
+        self.collector.shutdown()
+
+
+def time_steps(run, steps: int, seed: int) -> tuple[float, float]:
+    """Wall-clock and process-CPU seconds per step of one call of ``run``."""
     wall, cpu = time.perf_counter(), time.process_time()
-    env.rollout(steps, break_when_any_done=False)
+    run(seed)
     return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
 
 
-def real_steps(steps: int, repeats: int, seed: int) -> None:
+def real_steps(steps: int, repeats: int, seed: int, path: str = "rollout") -> None:
     constraint = make_constraint("reacher")
-    envs = {which: build_env(which, constraint, seed) for which in CONFIGS}
-    for env in envs.values():
-        env.rollout(20, break_when_any_done=False)  # warm-up: lazy spec and key caches
+    runner = {"rollout": RolloutSteps, "collector": CollectorSteps}[path]
+    runs = {which: runner(build_env(which, constraint, seed), steps) for which in CONFIGS}
     wall = {which: [] for which in CONFIGS}
     cpu = {which: [] for which in CONFIGS}
     for rep in range(repeats):
         # a different order each repetition, so drifts of the machine hit every config alike
         order = CONFIGS[rep % len(CONFIGS) :] + CONFIGS[: rep % len(CONFIGS)]
         for which in order:
-            w, c = time_rollout(envs[which], steps, seed + rep)
+            w, c = time_steps(runs[which], steps, seed + rep)
             wall[which].append(w)
             cpu[which].append(c)
-    for env in envs.values():
-        env.close()
+    for run in runs.values():
+        run.close()
 
     bare_wall = statistics.median(wall["bare"])
     bare_cpu, best_bare_cpu = statistics.median(cpu["bare"]), min(cpu["bare"])
-    print(
-        f"\nReal steps: make_env('reacher').rollout({steps}), random actions, "
-        f"{repeats} interleaved repetitions"
-    )
+    how = {
+        "rollout": f"make_env('reacher').rollout({steps})",
+        "collector": f"Collector(make_env('reacher'), frames_per_batch={steps}, use_buffers=True)",
+    }[path]
+    print(f"\nReal steps: {how}, random actions, {repeats} interleaved repetitions")
     print(
         f"{'config':<22}{'steps/s':>9}{'us/step':>9}{'ratio':>7}{'overhead':>9}{'+us':>7}"
         f"  | {'cpu ratio':>9}{'best':>7}"
@@ -254,10 +298,20 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=25)
     parser.add_argument("--batch", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--paths",
+        nargs="+",
+        default=["rollout"],
+        help=f"how the real steps are taken, any of {PATHS}",
+    )
     args = parser.parse_args(argv)
+    bad = [p for p in args.paths if p not in PATHS]
+    if bad:
+        parser.error(f"--paths: {bad} not among the accepted values {PATHS}")
     torch.set_num_threads(1)
     print(f"torch {torch.__version__}, 1 thread")
-    real_steps(args.steps, args.repeats, args.seed)
+    for path in args.paths:
+        real_steps(args.steps, args.repeats, args.seed, path)
     imagined_states(args.batch, args.repeats, args.seed)
 
 
