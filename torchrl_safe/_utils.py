@@ -191,3 +191,15 @@ def read_key(td: TensorDictBase, key: NestedKey, owner: object) -> torch.Tensor:
     if value is None:
         raise missing_key(owner, key, td)
     return value
+
+
+def batch_entry(value: torch.Tensor, batch: torch.Size, what: str) -> torch.Tensor:
+    """``value`` as a ``[*B]`` tensor for the batch size ``batch``: a ``[*B, 1]`` one (TorchRL's
+    usual trailing unit dim) is squeezed, any other shape is refused with ``what`` named."""
+    if value.shape == (*batch, 1):
+        value = value.squeeze(-1)
+    if value.shape != batch:
+        raise ValueError(
+            f"{what} must have shape [*B] or [*B, 1] = {list(batch)}, got {list(value.shape)}."
+        )
+    return value

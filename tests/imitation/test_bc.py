@@ -206,7 +206,7 @@ def test_weighted_bc_loss_reads_its_weight_key_and_refuses_bad_weights():
     with pytest.raises(KeyError, match="weight_key"):
         loss(data)
     data.set(("labels", "w"), torch.ones(2, 3))
-    with pytest.raises(ValueError, match=r"shape \[\*B\] or \[\*B, 1\]"):
+    with pytest.raises(ValueError, match=r"weight.*shape \[\*B\] or \[\*B, 1\]"):
         loss(data)
     data.set(("labels", "w"), torch.tensor([1.0, 2.0]))
     torch.testing.assert_close(

@@ -203,6 +203,12 @@ def test_constructor_and_input_validation():
         model.predict(torch.randn(4, OBS), torch.randn(4, ACT), torch.full((4,), 2), "index")
     with pytest.raises(ValueError, match="needs a member index"):
         model.predict(torch.randn(4, OBS), torch.randn(4, ACT), member_mode="index")
+    with pytest.raises(ValueError, match=r"member index.*shape \[\*B\] or \[\*B, 1\]"):
+        model.predict(torch.randn(4, OBS), torch.randn(4, ACT), torch.zeros(4, 2).long(), "index")
+    # a [*B, 1] index reads as [*B]
+    obs, act, member = torch.randn(4, OBS), torch.randn(4, ACT), torch.tensor([0, 1, 1, 0])
+    flat = model.predict(obs, act, member, "index")
+    torch.testing.assert_close(model.predict(obs, act, member.unsqueeze(-1), "index"), flat)
     model.member_mode = "index"
     with pytest.raises(KeyError, match="ensemble_member"):
         model(TensorDict({"observation": torch.randn(OBS), "action": torch.randn(ACT)}))

@@ -21,6 +21,8 @@ from tensordict.nn import TensorDictModuleBase, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import BCLoss, LossModule
 
+from torchrl_safe._utils import batch_entry
+
 __all__ = ["BCLoss", "ChoiceImitationLoss", "WeightedBCLoss", "REDUCTIONS"]
 
 #: accepted values of ``reduction``.
@@ -270,13 +272,9 @@ class WeightedBCLoss(BCLoss):
                 f"{type(self).__name__}: the batch has no weight entry {self.weight_key!r} "
                 f"(weight_key); store one with the labels."
             )
-        if weight.shape == (*batch, 1):
-            weight = weight.squeeze(-1)
-        if weight.shape != batch:
-            raise ValueError(
-                f"{type(self).__name__}: the weight {self.weight_key!r} must have shape [*B] or "
-                f"[*B, 1] = {list(batch)}, got {list(weight.shape)}."
-            )
+        weight = batch_entry(
+            weight, batch, f"{type(self).__name__}: the weight {self.weight_key!r}"
+        )
         per_state = super().forward(tensordict).get("loss_bc")
         # elementwise losses (MSE) carry the action's dimensions: one loss per state
         per_state = per_state.reshape(*batch, -1).mean(-1)

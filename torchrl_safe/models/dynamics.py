@@ -17,7 +17,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
-from torchrl_safe._utils import check_int, read_key
+from torchrl_safe._utils import batch_entry, check_int, read_key
 
 __all__ = ["DynamicsModel", "EnsembleLinear", "MEMBER_MODES"]
 
@@ -822,13 +822,7 @@ class DynamicsModel(TensorDictModuleBase):
                 f"the member index ({self.member_key!r}) must be an integer tensor, got "
                 f"{member.dtype if isinstance(member, torch.Tensor) else type(member).__name__}."
             )
-        if member.shape == (*batch, 1):
-            member = member.squeeze(-1)
-        if member.shape != batch:
-            raise ValueError(
-                f"the member index ({self.member_key!r}) must have shape {tuple(batch)} or "
-                f"{(*batch, 1)}, got {tuple(member.shape)}."
-            )
+        member = batch_entry(member, batch, f"the member index ({self.member_key!r})")
         member = member.reshape(-1).long()
         if member.numel() and (member.min() < 0 or member.max() >= self.ensemble_size):
             raise ValueError(
